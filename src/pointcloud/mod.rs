@@ -10,7 +10,9 @@ pub mod kdtree;
 pub mod stats;
 pub mod synthetic;
 
-pub use downsample::{random_subset, random_subset_indices, voxel_grid};
+pub use downsample::{
+    random_subset, random_subset_indices, voxel_clusters, voxel_grid, VoxelClusters,
+};
 pub use io::{read_points, write_points, PointIoError};
 pub use kdtree::{KdTree, Neighbour};
 pub use stats::{centroid, covariance, Pca};

@@ -198,7 +198,34 @@ impl GaussianMixture<'_> {
         mode: EStepMode,
         cancel: &CancelFlag,
     ) -> Result<Responsibilities, RegistrationError> {
+        self.e_step_weighted(targets, None, mode, cancel)
+    }
+
+    /// [`Self::e_step`] with a multiplicity `cₙ ≥ 0` per target: target n
+    /// counts as `cₙ` coincident targets, so `P1`, `PX`, `Pt1`, `Np` and
+    /// `Σ ln(den)` are those of the expanded set, with `Pt1ₙ` the summed
+    /// posterior of all `cₙ` copies (CPD's clustered E-step feeds voxel
+    /// cluster centroids with their member counts through here).
+    ///
+    /// # Errors
+    /// As [`Self::e_step`]; [`RegistrationError::InvalidParameter`] when the
+    /// multiplicities are not one finite non-negative value per target.
+    pub fn e_step_weighted(
+        &self,
+        targets: &[Point3<f64>],
+        target_weights: Option<&[f64]>,
+        mode: EStepMode,
+        cancel: &CancelFlag,
+    ) -> Result<Responsibilities, RegistrationError> {
         self.check(targets)?;
+        if let Some(c) = target_weights {
+            if c.len() != targets.len() || c.iter().any(|v| !(*v >= 0.0 && v.is_finite())) {
+                return Err(RegistrationError::InvalidParameter {
+                    name: "target multiplicities",
+                    reason: "one finite non-negative multiplicity per target".into(),
+                });
+            }
+        }
         let m = self.centres.len();
         let soa = Soa {
             x: self.centres.iter().map(|p| p.x).collect(),
@@ -224,16 +251,23 @@ impl GaussianMixture<'_> {
                 Some((tree, 2.0 * self.sigma2 * (1.0 / epsilon).ln()))
             }
         };
-        let blocks: Vec<&[Point3<f64>]> = targets.chunks(TARGETS_PER_BLOCK).collect();
+        let blocks: Vec<(usize, &[Point3<f64>])> = targets
+            .chunks(TARGETS_PER_BLOCK)
+            .enumerate()
+            .map(|(i, b)| (i * TARGETS_PER_BLOCK, b))
+            .collect();
         let partials: Vec<Result<Partial, RegistrationError>> = blocks
             .par_iter()
-            .map(|block| {
+            .map(|&(offset, block)| {
                 if cancel.is_cancelled() {
                     return Err(RegistrationError::Cancelled);
                 }
+                let multiplicity = target_weights.map(|c| &c[offset..offset + block.len()]);
                 Ok(match &tree {
-                    None => self.exact_block(block, &soa),
-                    Some((tree, cutoff2)) => self.truncated_block(block, &soa, tree, *cutoff2),
+                    None => self.exact_block(block, multiplicity, &soa),
+                    Some((tree, cutoff2)) => {
+                        self.truncated_block(block, multiplicity, &soa, tree, *cutoff2)
+                    }
                 })
             })
             .collect();
@@ -284,13 +318,18 @@ impl GaussianMixture<'_> {
         sum + self.outlier
     }
 
-    fn exact_block(&self, block: &[Point3<f64>], soa: &Soa) -> Partial {
+    fn exact_block(
+        &self,
+        block: &[Point3<f64>],
+        multiplicity: Option<&[f64]>,
+        soa: &Soa,
+    ) -> Partial {
         let m = soa.x.len();
         let mut partial = Partial::new(m, block.len());
         let mut row = vec![0.0; m];
-        for x in block {
+        for (i, x) in block.iter().enumerate() {
             let den = self.exact_row(x, soa, &mut row);
-            partial.add_dense_row(x, &row, den);
+            partial.add_dense_row(x, &row, den, multiplicity.map_or(1.0, |c| c[i]));
         }
         partial.pairs = (block.len() * m) as u64;
         partial
@@ -299,6 +338,7 @@ impl GaussianMixture<'_> {
     fn truncated_block(
         &self,
         block: &[Point3<f64>],
+        multiplicity: Option<&[f64]>,
         soa: &Soa,
         tree: &KdTree,
         cutoff2: f64,
@@ -311,7 +351,8 @@ impl GaussianMixture<'_> {
         // below ε times the nearest kernel whenever the nearest lies within
         // √2·σ (kernel ≥ 1/e), the usual case, and saves a nearest query.
         let optimistic = (cutoff2 + 2.0 * self.sigma2).sqrt();
-        for x in block {
+        for (i, x) in block.iter().enumerate() {
+            let copies = multiplicity.map_or(1.0, |c| c[i]);
             hits.clear();
             let mut nearest2 = f64::INFINITY;
             tree.for_each_within_radius(x, optimistic, |n| {
@@ -334,6 +375,7 @@ impl GaussianMixture<'_> {
             }
             let den = sum + self.outlier;
             let (inv, log) = denominator_terms(den);
+            let inv = inv * copies;
             let mut row_total = 0.0;
             for &(j, k) in &hits {
                 let p = k * inv;
@@ -345,7 +387,7 @@ impl GaussianMixture<'_> {
                 row_total += p;
             }
             partial.pt1.push(row_total);
-            partial.sum_log += log;
+            partial.sum_log += copies * log;
             partial.pairs += hits.len() as u64;
         }
         partial
@@ -373,8 +415,10 @@ impl Partial {
         }
     }
 
-    fn add_dense_row(&mut self, x: &Point3<f64>, row: &[f64], den: f64) {
+    /// Adds one target's kernel row; `copies` is its multiplicity.
+    fn add_dense_row(&mut self, x: &Point3<f64>, row: &[f64], den: f64, copies: f64) {
         let (inv, log) = denominator_terms(den);
+        let (inv, log) = (inv * copies, log * copies);
         let mut row_total = 0.0;
         for ((p1, px), &k) in self.p1.iter_mut().zip(self.px.iter_mut()).zip(row) {
             let p = k * inv;
@@ -555,6 +599,42 @@ mod tests {
             assert!(max_abs_diff(&cut.pt1, &exact.pt1) < 1e-8);
             assert!((cut.sum_log_denominator - exact.sum_log_denominator).abs() < 1e-6);
         }
+    }
+
+    /// A target of multiplicity c is c coincident targets, in both modes.
+    #[test]
+    fn weighted_targets_equal_repeated_targets() {
+        let targets = random_cloud(700, 11, 10.0);
+        let centres = random_cloud(200, 12, 10.0);
+        let copies: Vec<f64> = (0..targets.len()).map(|i| (i % 3) as f64).collect();
+        let repeated: Vec<Point3<f64>> = targets
+            .iter()
+            .zip(&copies)
+            .flat_map(|(p, c)| std::iter::repeat_n(*p, *c as usize))
+            .collect();
+        let g = GaussianMixture {
+            centres: &centres,
+            sigma2: 3.0,
+            weights: None,
+            outlier: 1e-3,
+        };
+        let cancel = CancelFlag::new();
+        for mode in [EStepMode::Exact, EStepMode::Truncated { epsilon: 1e-12 }] {
+            let weighted = g
+                .e_step_weighted(&targets, Some(&copies), mode, &cancel)
+                .unwrap();
+            let plain = g.e_step(&repeated, mode, &cancel).unwrap();
+            assert!(max_abs_diff(&weighted.p1, &plain.p1) < 1e-9);
+            assert!((weighted.total - plain.total).abs() < 1e-8);
+            assert!((weighted.sum_log_denominator - plain.sum_log_denominator).abs() < 1e-7);
+            let a = weighted.moments(&centres, &targets).unwrap();
+            let b = plain.moments(&centres, &repeated).unwrap();
+            assert!((a.cross - b.cross).norm() < 1e-7);
+            assert!((a.target_scatter - b.target_scatter).abs() < 1e-7);
+        }
+        assert!(g
+            .e_step_weighted(&targets, Some(&copies[1..]), EStepMode::Exact, &cancel)
+            .is_err());
     }
 
     #[test]

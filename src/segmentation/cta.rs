@@ -91,16 +91,14 @@ fn probabilities_to_labels(frame: &SliceFrame, classes: usize, probs: &[f32], la
     let plane = frame.height * frame.width;
     for j in 0..ny {
         for i in 0..nx {
+            // outside the network's field the voxel is background
+            let Some(tap) = frame.network_tap(i as f64, j as f64) else {
+                labels[i + nx * j] = 0;
+                continue;
+            };
             let mut best = (0usize, f32::NEG_INFINITY);
             for c in 0..classes {
-                // outside the network's field the voxel is background
-                let fill = if c == 0 { 1.0 } else { 0.0 };
-                let p = frame.network_value_at(
-                    &probs[c * plane..(c + 1) * plane],
-                    i as f64,
-                    j as f64,
-                    fill,
-                );
+                let p = tap.sample(&probs[c * plane..(c + 1) * plane]);
                 if p > best.1 {
                     best = (c, p);
                 }

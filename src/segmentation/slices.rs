@@ -84,26 +84,57 @@ impl SliceFrame {
     /// Reads one channel of a network-sized map (`height × width`, row-major) at
     /// in-plane index `(i, j)`, bilinearly; pixels beyond the map read `fill`.
     pub fn network_value_at(&self, map: &[f32], i: f64, j: f64, fill: f32) -> f32 {
+        self.network_tap(i, j).map_or(fill, |tap| tap.sample(map))
+    }
+
+    /// The bilinear taps of in-plane index `(i, j)` on the network grid (`None`
+    /// beyond the map), to read several channels at one position for the cost
+    /// of one; `tap.sample(map)` equals [`Self::network_value_at`] there.
+    pub fn network_tap(&self, i: f64, j: f64) -> Option<BilinearTap> {
         let (row, column) = self.index_to_pixel(i, j);
-        bilinear(map, self.width, self.height, column, row).unwrap_or(fill)
+        BilinearTap::new(self.width, self.height, column, row)
+    }
+}
+
+/// The four pixels and weights of one bilinear sample of an `nx × ny` image.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BilinearTap {
+    offsets: [usize; 4],
+    fx: f32,
+    fy: f32,
+}
+
+impl BilinearTap {
+    /// Taps at fractional `(x, y)`; `None` more than half a pixel outside the
+    /// outermost centres (the rule of [`bilinear`]).
+    pub fn new(nx: usize, ny: usize, x: f64, y: f64) -> Option<BilinearTap> {
+        if !(x >= -0.5 && x <= nx as f64 - 0.5 && y >= -0.5 && y <= ny as f64 - 0.5) {
+            return None;
+        }
+        let x = x.clamp(0.0, (nx - 1) as f64);
+        let y = y.clamp(0.0, (ny - 1) as f64);
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(nx - 1), (y0 + 1).min(ny - 1));
+        Some(BilinearTap {
+            offsets: [x0 + nx * y0, x1 + nx * y0, x0 + nx * y1, x1 + nx * y1],
+            fx: (x - x0 as f64) as f32,
+            fy: (y - y0 as f64) as f32,
+        })
+    }
+
+    /// The interpolated value of `image` (same size as the taps were made for).
+    pub fn sample(&self, image: &[f32]) -> f32 {
+        let [a, b, c, d] = self.offsets.map(|o| image[o]);
+        let top = a * (1.0 - self.fx) + b * self.fx;
+        let bottom = c * (1.0 - self.fx) + d * self.fx;
+        top * (1.0 - self.fy) + bottom * self.fy
     }
 }
 
 /// Bilinear sample of an `nx × ny` image (x fastest) at fractional `(x, y)`;
 /// `None` more than half a pixel outside the outermost centres.
 pub fn bilinear(image: &[f32], nx: usize, ny: usize, x: f64, y: f64) -> Option<f32> {
-    if !(x >= -0.5 && x <= nx as f64 - 0.5 && y >= -0.5 && y <= ny as f64 - 0.5) {
-        return None;
-    }
-    let x = x.clamp(0.0, (nx - 1) as f64);
-    let y = y.clamp(0.0, (ny - 1) as f64);
-    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-    let (x1, y1) = ((x0 + 1).min(nx - 1), (y0 + 1).min(ny - 1));
-    let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
-    let at = |a: usize, b: usize| image[a + nx * b];
-    let top = at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx;
-    let bottom = at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx;
-    Some(top * (1.0 - fy) + bottom * fy)
+    BilinearTap::new(nx, ny, x, y).map(|tap| tap.sample(image))
 }
 
 #[cfg(test)]

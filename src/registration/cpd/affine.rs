@@ -25,6 +25,12 @@ pub struct CpdAffine {
     pub kdtree_sigma_fraction: f64,
     /// Relative kernel value dropped by the truncated E-step (default 1e-10).
     pub kdtree_epsilon: f64,
+    /// While σ is wide, bin both clouds into voxels of edge
+    /// `cluster_cell_fraction · σ` and run the E-step on the cells
+    /// (centroid, count, scatter) as long as that cuts the kernel pairs at
+    /// least in half; the last iterations always use every point (default
+    /// 0.25; 0 = every iteration on the full clouds).
+    pub cluster_cell_fraction: f64,
 }
 
 impl Default for CpdAffine {
@@ -36,6 +42,7 @@ impl Default for CpdAffine {
             sigma2: None,
             kdtree_sigma_fraction: 0.1,
             kdtree_epsilon: 1e-10,
+            cluster_cell_fraction: 0.25,
         }
     }
 }
@@ -58,6 +65,7 @@ impl Registrar for CpdAffine {
             sigma2: self.sigma2,
             kdtree_sigma_fraction: self.kdtree_sigma_fraction,
             kdtree_epsilon: self.kdtree_epsilon,
+            cluster_cell_fraction: self.cluster_cell_fraction,
         };
         register_em(self.name(), &settings, source, target, cancel, 4, |m| {
             m.fit_affine()
@@ -110,6 +118,29 @@ mod tests {
         let reg = cpd.register(&source, &target, &CancelFlag::new()).unwrap();
         let err = max_error(&reg, &clean);
         assert!(err < 0.4, "max point error {err} mm");
+    }
+
+    /// Stated tolerance: as for CPD rigid, the clustered wide-σ iterations
+    /// move the optimum by < 0.01 mm.
+    #[test]
+    fn cpd_affine_clustered_and_full_e_steps_reach_the_same_optimum() {
+        let clean = ellipsoid_shell(4000, 35);
+        let target = noisy_with_outliers(&clean, truth, 0.5, 0.0, 36);
+        let source = crate::pointcloud::random_subset(&clean, 1500, 37);
+        let full = CpdAffine {
+            cluster_cell_fraction: 0.0,
+            ..CpdAffine::default()
+        };
+        let cancel = CancelFlag::new();
+        let a = full.register(&source, &target, &cancel).unwrap();
+        let b = CpdAffine::default()
+            .register(&source, &target, &cancel)
+            .unwrap();
+        let worst = clean
+            .iter()
+            .map(|p| (a.transform.apply(p) - b.transform.apply(p)).norm())
+            .fold(0.0, f64::max);
+        assert!(worst < 0.01, "full vs clustered differ by {worst} mm");
     }
 
     #[test]

@@ -24,7 +24,7 @@ use super::icp::{invalid, rms_residual, validate_inputs};
 use super::procrustes::WeightedMoments;
 use super::{affine_matrix, Diagnostics, Registration, RegistrationError, Transform};
 use crate::cancel::CancelFlag;
-use crate::pointcloud::{centroid, KdTree};
+use crate::pointcloud::{centroid, voxel_clusters, KdTree, VoxelClusters};
 use nalgebra::{Matrix3, Point3, Vector3};
 use std::time::Instant;
 
@@ -37,7 +37,12 @@ pub(crate) struct EmSettings {
     pub sigma2: Option<f64>,
     pub kdtree_sigma_fraction: f64,
     pub kdtree_epsilon: f64,
+    pub cluster_cell_fraction: f64,
 }
+
+/// Clustering is used only while it cuts the E-step's pairs by at least this
+/// factor; below it the bookkeeping is not worth the approximation.
+const CLUSTER_MIN_GAIN: f64 = 2.0;
 
 /// Below this normalised σ² the fit is exact to far under a micrometre;
 /// going on would only underflow the kernels.
@@ -64,6 +69,12 @@ impl EmSettings {
         }
         if !(self.kdtree_epsilon > 0.0 && self.kdtree_epsilon < 1.0) {
             return Err(invalid("kdtree_epsilon", "must lie in (0, 1)"));
+        }
+        if !(0.0..=1.0).contains(&self.cluster_cell_fraction) {
+            return Err(invalid(
+                "cluster_cell_fraction",
+                "cell edge as a fraction of σ must lie in [0, 1] (0 = never cluster)",
+            ));
         }
         Ok(())
     }
@@ -160,6 +171,10 @@ where
     let mut converged = false;
     let mut iterations = 0;
     let outlier_ratio = settings.w / (1.0 - settings.w) * m / n;
+    // once clusters stop paying (σ has shrunk to the point spacing) they are
+    // not tried again
+    let mut clustering = settings.cluster_cell_fraction > 0.0;
+    let mut clustered_iterations = 0;
     while iterations < settings.max_iterations {
         if cancel.is_cancelled() {
             return Err(RegistrationError::Cancelled);
@@ -171,16 +186,40 @@ where
         } else {
             EStepMode::Exact
         };
-        let mixture = GaussianMixture {
-            centres: &moved,
-            sigma2,
-            weights: None,
-            outlier: (2.0 * std::f64::consts::PI * sigma2).powf(1.5) * outlier_ratio,
+        let outlier = (2.0 * std::f64::consts::PI * sigma2).powf(1.5) * outlier_ratio;
+        let clusters = if clustering {
+            let c = ClusteredClouds::new(&x, &y, &linear, sigma2, settings.cluster_cell_fraction);
+            if c.gain(x.len(), y.len()) >= CLUSTER_MIN_GAIN {
+                Some(c)
+            } else {
+                clustering = false;
+                None
+            }
+        } else {
+            None
         };
-        let resp = mixture.e_step(&x, mode, cancel)?;
-        // negative log-likelihood up to a constant (the reference's L)
-        let nll = -resp.sum_log_denominator + 1.5 * n * sigma2.ln();
-        let moments = resp.moments(&y, &x)?;
+        let (moments, nll) = match &clusters {
+            Some(c) => {
+                clustered_iterations += 1;
+                // an approximate likelihood: never compared for convergence
+                (
+                    c.moments(&linear, &translation, sigma2, outlier, cancel)?,
+                    None,
+                )
+            }
+            None => {
+                let mixture = GaussianMixture {
+                    centres: &moved,
+                    sigma2,
+                    weights: None,
+                    outlier,
+                };
+                let resp = mixture.e_step(&x, mode, cancel)?;
+                // negative log-likelihood up to a constant (the reference's L)
+                let nll = -resp.sum_log_denominator + 1.5 * n * sigma2.ln();
+                (resp.moments(&y, &x)?, Some(nll))
+            }
+        };
         let (b, tau) = m_step(&moments)?;
         linear = b;
         translation = tau;
@@ -197,14 +236,15 @@ where
             converged = true;
             break;
         }
-        if let Some(prev) = previous_nll {
+        if let (Some(prev), Some(nll)) = (previous_nll, nll) {
             if ((nll - prev) / nll).abs() <= settings.tolerance {
                 converged = true;
                 break;
             }
         }
-        previous_nll = Some(nll);
+        previous_nll = nll;
     }
+    tracing::debug!(method, iterations, clustered_iterations, "CPD finished");
     let (world_linear, world_translation) = norm.world(&linear, &translation);
     let transform = Transform::linear(affine_matrix(&world_linear, &world_translation));
     let tree = KdTree::new(target)?;
@@ -222,4 +262,93 @@ where
             target_points: target.len(),
         },
     })
+}
+
+/// Both clouds binned into voxels of edge ≈ `fraction · σ` for one E-step.
+///
+/// While σ is large the Gaussian kernel hardly changes across such a cell, so
+/// a cell's points act as one point of weight = their count at the centroid
+/// (the first-order error cancels there; the relative error of a kernel sum
+/// is about `½·s²·(d²/σ² − 3)/σ²` for member spread `s`, ≈ 1 % at d = 3σ with
+/// the default fraction 0.25). The member scatter is added back into the
+/// M-step's moments, so σ² is not biased low. This is the E-step of the
+/// early, wide-σ iterations, which otherwise visit every pair; the final
+/// iterations always run on the full clouds, so the optimum reached is the
+/// exact algorithm's.
+struct ClusteredClouds {
+    target: VoxelClusters,
+    source: VoxelClusters,
+}
+
+impl ClusteredClouds {
+    fn new(
+        target: &[Point3<f64>],
+        source: &[Point3<f64>],
+        linear: &Matrix3<f64>,
+        sigma2: f64,
+        fraction: f64,
+    ) -> Self {
+        let cell = fraction * sigma2.sqrt();
+        // source cells are cut in the unmoved frame: shrink them by the map's
+        // largest stretch so they are no larger than `cell` once moved
+        let stretch = linear.singular_values().max().max(f64::MIN_POSITIVE);
+        ClusteredClouds {
+            target: voxel_clusters(target, cell),
+            source: voxel_clusters(source, cell / stretch),
+        }
+    }
+
+    /// Factor by which clustering cuts the number of kernel pairs.
+    fn gain(&self, n: usize, m: usize) -> f64 {
+        (n as f64 * m as f64) / (self.target.counts.len() as f64 * self.source.counts.len() as f64)
+    }
+
+    /// The moments CPD's M-step needs, from the cluster-level E-step.
+    fn moments(
+        &self,
+        linear: &Matrix3<f64>,
+        translation: &Vector3<f64>,
+        sigma2: f64,
+        outlier: f64,
+        cancel: &CancelFlag,
+    ) -> Result<WeightedMoments, RegistrationError> {
+        let moved: Vec<Point3<f64>> = self
+            .source
+            .centroids
+            .iter()
+            .map(|p| Point3::from(linear * p.coords + translation))
+            .collect();
+        let mixture = GaussianMixture {
+            centres: &moved,
+            sigma2,
+            weights: Some(&self.source.counts),
+            outlier,
+        };
+        let resp = mixture.e_step_weighted(
+            &self.target.centroids,
+            Some(&self.target.counts),
+            EStepMode::Exact,
+            cancel,
+        )?;
+        let mut moments = resp.moments(&self.source.centroids, &self.target.centroids)?;
+        // each member gets its cluster's posterior share: add the within-cell
+        // scatter the centroids leave out
+        for ((pt1, count), scatter) in resp
+            .pt1
+            .iter()
+            .zip(&self.target.counts)
+            .zip(&self.target.scatter)
+        {
+            moments.target_scatter += pt1 / count * scatter.trace();
+        }
+        for ((p1, count), scatter) in resp
+            .p1
+            .iter()
+            .zip(&self.source.counts)
+            .zip(&self.source.scatter)
+        {
+            moments.source_scatter += *scatter * (p1 / count);
+        }
+        Ok(moments)
+    }
 }

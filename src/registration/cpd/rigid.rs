@@ -29,6 +29,12 @@ pub struct CpdRigid {
     pub kdtree_sigma_fraction: f64,
     /// Relative kernel value dropped by the truncated E-step (default 1e-10).
     pub kdtree_epsilon: f64,
+    /// While σ is wide, bin both clouds into voxels of edge
+    /// `cluster_cell_fraction · σ` and run the E-step on the cells
+    /// (centroid, count, scatter) as long as that cuts the kernel pairs at
+    /// least in half; the last iterations always use every point (default
+    /// 0.25; 0 = every iteration on the full clouds).
+    pub cluster_cell_fraction: f64,
 }
 
 impl Default for CpdRigid {
@@ -41,6 +47,7 @@ impl Default for CpdRigid {
             sigma2: None,
             kdtree_sigma_fraction: 0.1,
             kdtree_epsilon: 1e-10,
+            cluster_cell_fraction: 0.25,
         }
     }
 }
@@ -54,6 +61,7 @@ impl CpdRigid {
             sigma2: self.sigma2,
             kdtree_sigma_fraction: self.kdtree_sigma_fraction,
             kdtree_epsilon: self.kdtree_epsilon,
+            cluster_cell_fraction: self.cluster_cell_fraction,
         }
     }
 }
@@ -171,6 +179,42 @@ mod tests {
             .fold(0.0, f64::max);
         assert!(worst < 1e-4, "exact vs truncated differ by {worst} mm");
         assert_eq!(a.diagnostics.iterations, b.diagnostics.iterations);
+    }
+
+    /// Stated tolerance: the clustered wide-σ E-step moves the optimum by
+    /// < 0.01 mm (the final iterations run on every point), and only the
+    /// early iterations are clustered.
+    #[test]
+    fn cpd_rigid_clustered_and_full_e_steps_reach_the_same_optimum() {
+        let clean = ellipsoid_shell(4000, 31);
+        let target = noisy_with_outliers(&clean, &truth(), 0.5, 0.05, 32);
+        let source = crate::pointcloud::random_subset(&clean, 1500, 33);
+        let full = CpdRigid {
+            cluster_cell_fraction: 0.0,
+            ..CpdRigid::default()
+        };
+        let cancel = CancelFlag::new();
+        let a = full.register(&source, &target, &cancel).unwrap();
+        let b = CpdRigid::default()
+            .register(&source, &target, &cancel)
+            .unwrap();
+        let worst = clean
+            .iter()
+            .map(|p| (a.transform.apply(p) - b.transform.apply(p)).norm())
+            .fold(0.0, f64::max);
+        assert!(worst < 0.01, "full vs clustered differ by {worst} mm");
+        assert!(b.diagnostics.converged);
+        let bad = CpdRigid {
+            cluster_cell_fraction: 2.0,
+            ..CpdRigid::default()
+        };
+        assert!(matches!(
+            bad.register(&source, &target, &cancel),
+            Err(RegistrationError::InvalidParameter {
+                name: "cluster_cell_fraction",
+                ..
+            })
+        ));
     }
 
     #[test]
