@@ -40,8 +40,8 @@ def main():
     ap.add_argument("--train-cases", type=int, default=24)
     ap.add_argument("--train-seed", type=int, default=1)
     ap.add_argument("--heldout-seed", type=int, default=2)
-    ap.add_argument("--heldout-small", type=int, default=6)
-    ap.add_argument("--heldout-standard", type=int, default=1)
+    ap.add_argument("--heldout-small", type=int, default=8)
+    ap.add_argument("--heldout-standard", type=int, default=6)
     ap.add_argument("--seed", type=int, default=7, help="training seed (weights, batches)")
     ap.add_argument("--cta-epochs", type=int, default=24)
     ap.add_argument("--spect-epochs", type=int, default=40)
@@ -51,8 +51,9 @@ def main():
     ap.add_argument("--skip-train", action="store_true", help="only re-run the held-out evaluation")
     args = ap.parse_args()
 
-    run(["cargo", "build", "--quiet"])
-    exe = ROOT / "target" / "debug" / "cardiofuse"
+    # release: the held-out timings go into the cards
+    run(["cargo", "build", "--release", "--quiet"])
+    exe = ROOT / "target" / "release" / "cardiofuse"
     env = dict(os.environ, ORT_DYLIB_PATH=str(ort_dylib()))
     if not args.skip_train:
         run([exe, "segmentation", "dataset", "--preset", "small", "--seed", args.train_seed,
@@ -80,6 +81,7 @@ def main():
             if p.wait() != 0:
                 sys.exit(f"training failed: {cmd[4:6]}")
     reports = {}
+    args.data.mkdir(parents=True, exist_ok=True)
     for preset, count in [("small", args.heldout_small), ("standard", args.heldout_standard)]:
         if count == 0:
             continue
@@ -103,7 +105,7 @@ def main():
                 "cases": len(r["cases"]),
                 "failed_cases": [c["case"] for c in r["cases"] if c.get("error")],
                 **{k: r[k] for k in keys},
-                "build": "debug profile (opt-level 1), ONNX Runtime CPU, 2 intra-op threads",
+                "build": "release profile, ONNX Runtime CPU, 2 intra-op threads",
             }
         card.setdefault("metrics", {})["held_out"] = held
         path.write_text(json.dumps(card, indent=2) + "\n")
