@@ -37,8 +37,10 @@ pub mod stage {
     pub const RESAMPLE: &str = "resample";
     /// Write the artifacts.
     pub const WRITE: &str = "write";
-    /// U-Net segmentation of both studies and their epicardial surfaces.
+    /// U-Net segmentation of both studies and the label clean-up.
     pub const SEGMENT: &str = "segment";
+    /// Epicardial surface point clouds from the segmentations.
+    pub const SURFACES: &str = "surfaces";
     /// Landmarks of both studies.
     pub const LANDMARKS: &str = "landmarks";
     /// Scale normalisation + Umeyama on the landmarks.

@@ -116,6 +116,7 @@ fn bcpd_job_on_an_unseen_phantom_writes_every_artifact_and_meets_the_truth() {
         [
             "load",
             "segment",
+            "surfaces",
             "landmarks",
             "coarse",
             "register",

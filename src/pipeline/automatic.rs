@@ -19,8 +19,8 @@ use crate::phantom::Truth;
 use crate::registration::coarse::{coarse_register, CoarseRegistration};
 use crate::registration::{Method, Registration, Similarity, Transform};
 use crate::segmentation::{
-    segment_cta, segment_spect, CtaSegmentation, Models, SegmentOptions, SpectSegmentation,
-    SurfaceOptions,
+    cta_surfaces, segment_cta_labels, segment_spect, CtaLabels, CtaSegmentation, Models,
+    SegmentOptions, SegmentationError, SpectSegmentation, SurfaceOptions,
 };
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
@@ -79,7 +79,19 @@ pub struct Segmented {
     pub spect: SpectSegmentation,
 }
 
-/// Segments the CTA (LV + RV) and the SPECT (LV) and extracts their surfaces.
+/// Both studies segmented, the CTA surfaces not yet extracted.
+#[derive(Debug, Clone)]
+pub struct Labelled {
+    /// CTA labels after clean-up.
+    pub cta: CtaLabels,
+    /// SPECT labels and LV epicardium: the polar segmentation yields the
+    /// epicardium itself (the outermost boundary of each polar row), so the
+    /// SPECT has no separate surface step.
+    pub spect: SpectSegmentation,
+}
+
+/// Segments the CTA (LV + RV) and the SPECT (LV) and extracts their surfaces:
+/// [`segment_labels`] then [`surfaces`].
 ///
 /// # Errors
 /// [`PipelineError::Segmentation`] naming the study, or [`PipelineError::Cancelled`].
@@ -90,19 +102,58 @@ pub fn segment(
     surface: &SurfaceOptions,
     cancel: &CancelFlag,
 ) -> Result<Segmented, PipelineError> {
-    let options = SegmentOptions {
+    let labelled = segment_labels(cta, spect, models, surface, cancel)?;
+    surfaces(labelled, surface, cancel)
+}
+
+fn segment_options(surface: &SurfaceOptions, cancel: &CancelFlag) -> SegmentOptions {
+    SegmentOptions {
         surface: *surface,
         cancel: cancel.clone(),
-    };
-    let wrap = |which: &'static str| {
-        move |source: crate::segmentation::SegmentationError| match source {
-            crate::segmentation::SegmentationError::Cancelled => PipelineError::Cancelled,
-            source => PipelineError::Segmentation { which, source },
-        }
-    };
-    let cta = segment_cta(cta, models, &options).map_err(wrap("cta"))?;
-    let spect = segment_spect(spect, models, &options).map_err(wrap("spect"))?;
-    Ok(Segmented { cta, spect })
+    }
+}
+
+fn segmentation_error(which: &'static str) -> impl Fn(SegmentationError) -> PipelineError {
+    move |source| match source {
+        SegmentationError::Cancelled => PipelineError::Cancelled,
+        source => PipelineError::Segmentation { which, source },
+    }
+}
+
+/// The `segment` stage: U-Net inference and label clean-up of both studies
+/// (and the SPECT's polar epicardium).
+///
+/// # Errors
+/// [`PipelineError::Segmentation`] naming the study, or [`PipelineError::Cancelled`].
+pub fn segment_labels(
+    cta: &Volume<f32>,
+    spect: &Volume<f32>,
+    models: &mut Models,
+    surface: &SurfaceOptions,
+    cancel: &CancelFlag,
+) -> Result<Labelled, PipelineError> {
+    let options = segment_options(surface, cancel);
+    let cta = segment_cta_labels(cta, models, &options).map_err(segmentation_error("cta"))?;
+    let spect = segment_spect(spect, models, &options).map_err(segmentation_error("spect"))?;
+    Ok(Labelled { cta, spect })
+}
+
+/// The `surfaces` stage: the CTA LV and RV epicardial surfaces from the labels.
+///
+/// # Errors
+/// [`PipelineError::Segmentation`] (`cta`) when a structure has no surface, or
+/// [`PipelineError::Cancelled`].
+pub fn surfaces(
+    labelled: Labelled,
+    surface: &SurfaceOptions,
+    cancel: &CancelFlag,
+) -> Result<Segmented, PipelineError> {
+    let options = segment_options(surface, cancel);
+    let cta = cta_surfaces(labelled.cta, &options).map_err(segmentation_error("cta"))?;
+    Ok(Segmented {
+        cta,
+        spect: labelled.spect,
+    })
 }
 
 /// Landmarks of both studies and the coarse similarity.

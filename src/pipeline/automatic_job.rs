@@ -26,7 +26,8 @@ use std::path::Path;
 /// Relative cost of each stage, for the overall progress fraction.
 const WEIGHTS: &[(&str, f64)] = &[
     (stage::LOAD, 0.05),
-    (stage::SEGMENT, 0.3),
+    (stage::SEGMENT, 0.24),
+    (stage::SURFACES, 0.06),
     (stage::LANDMARKS, 0.04),
     (stage::COARSE, 0.01),
     (stage::REGISTER, 0.25),
@@ -238,10 +239,12 @@ pub(super) fn run(
     let spect = load_volume(&request.spect_volume, &request.load_options, "spect")?;
 
     clock.begin(stage::SEGMENT)?;
-    let segmented = {
+    let labelled = {
         let mut models = pool.checkout();
-        automatic::segment(&cta, &spect, &mut models, &options.surface, cancel)?
+        automatic::segment_labels(&cta, &spect, &mut models, &options.surface, cancel)?
     };
+    clock.begin(stage::SURFACES)?;
+    let segmented = automatic::surfaces(labelled, &options.surface, cancel)?;
     let landmark_params = automatic::landmark_params(options.landmarks.as_ref())?;
 
     clock.begin(stage::LANDMARKS)?;

@@ -149,7 +149,8 @@ struct Soa {
 /// Per-block partial sums.
 struct Partial {
     p1: Vec<f64>,
-    px: Vec<[f64; 3]>,
+    /// `PX` by coordinate (x, y, z), so the dense update vectorises.
+    px: [Vec<f64>; 3],
     pt1: Vec<f64>,
     sum_log: f64,
     pairs: u64,
@@ -271,65 +272,91 @@ impl GaussianMixture<'_> {
                 })
             })
             .collect();
-        let mut out = Responsibilities {
-            p1: vec![0.0; m],
-            pt1: Vec::with_capacity(targets.len()),
-            px: vec![Vector3::zeros(); m],
-            total: 0.0,
-            sum_log_denominator: 0.0,
-            pairs_evaluated: 0,
-        };
-        for partial in partials {
-            let partial = partial?;
-            for (acc, v) in out.p1.iter_mut().zip(&partial.p1) {
-                *acc += v;
-            }
-            for (acc, v) in out.px.iter_mut().zip(&partial.px) {
-                *acc += Vector3::new(v[0], v[1], v[2]);
-            }
-            out.pt1.extend_from_slice(&partial.pt1);
-            out.sum_log_denominator += partial.sum_log;
-            out.pairs_evaluated += partial.pairs;
-        }
-        out.total = out.pt1.iter().sum();
-        Ok(out)
+        merge_partials(m, targets.len(), partials)
     }
 
     fn inv_two_sigma2(&self) -> f64 {
         0.5 / self.sigma2
     }
 
-    /// Kernel row of one target into `row`; returns the denominator.
-    fn exact_row(&self, x: &Point3<f64>, soa: &Soa, row: &mut [f64]) -> f64 {
-        let g = self.inv_two_sigma2();
-        let mut sum = 0.0;
-        for ((((k, &cx), &cy), &cz), &a) in row
-            .iter_mut()
-            .zip(&soa.x)
-            .zip(&soa.y)
-            .zip(&soa.z)
-            .zip(&soa.a)
-        {
-            let (dx, dy, dz) = (x.x - cx, x.y - cy, x.z - cz);
-            let v = a * exp_nonpositive(-(dx * dx + dy * dy + dz * dz) * g);
-            *k = v;
-            sum += v;
-        }
-        sum + self.outlier
-    }
-
+    /// The exact sweep of one block of targets. On x86-64 CPUs with AVX2 and
+    /// FMA (checked at run time) the same code is compiled for them: the
+    /// kernel loop is 4 lanes wide instead of 2.
     fn exact_block(
         &self,
         block: &[Point3<f64>],
         multiplicity: Option<&[f64]>,
         soa: &Soa,
     ) -> Partial {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports the features the function is compiled for.
+                return unsafe { self.exact_block_avx2(block, multiplicity, soa) };
+            }
+        }
+        self.exact_block_portable(block, multiplicity, soa)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn exact_block_avx2(
+        &self,
+        block: &[Point3<f64>],
+        multiplicity: Option<&[f64]>,
+        soa: &Soa,
+    ) -> Partial {
+        self.exact_block_portable(block, multiplicity, soa)
+    }
+
+    /// Loops written without a floating-point reduction in their bodies
+    /// (a strict-order sum cannot be vectorised): the kernel row is stored,
+    /// then summed in eight lanes.
+    #[inline(always)]
+    fn exact_block_portable(
+        &self,
+        block: &[Point3<f64>],
+        multiplicity: Option<&[f64]>,
+        soa: &Soa,
+    ) -> Partial {
         let m = soa.x.len();
+        let g = self.inv_two_sigma2();
         let mut partial = Partial::new(m, block.len());
         let mut row = vec![0.0; m];
         for (i, x) in block.iter().enumerate() {
-            let den = self.exact_row(x, soa, &mut row);
-            partial.add_dense_row(x, &row, den, multiplicity.map_or(1.0, |c| c[i]));
+            for ((((k, &cx), &cy), &cz), &a) in row
+                .iter_mut()
+                .zip(&soa.x)
+                .zip(&soa.y)
+                .zip(&soa.z)
+                .zip(&soa.a)
+            {
+                let (dx, dy, dz) = (x.x - cx, x.y - cy, x.z - cz);
+                *k = a * exp_nonpositive(-(dx * dx + dy * dy + dz * dz) * g);
+            }
+            let kernel_sum = lane_sum(&row);
+            let copies = multiplicity.map_or(1.0, |c| c[i]);
+            let (inv, log) = denominator_terms(kernel_sum + self.outlier);
+            let inv = inv * copies;
+            let [px_all, py_all, pz_all] = &mut partial.px;
+            for ((((p1, px), py), pz), &k) in partial
+                .p1
+                .iter_mut()
+                .zip(px_all.iter_mut())
+                .zip(py_all.iter_mut())
+                .zip(pz_all.iter_mut())
+                .zip(&row)
+            {
+                let p = k * inv;
+                *p1 += p;
+                *px += p * x.x;
+                *py += p * x.y;
+                *pz += p * x.z;
+            }
+            partial.pt1.push(kernel_sum * inv);
+            partial.sum_log += copies * log;
         }
         partial.pairs = (block.len() * m) as u64;
         partial
@@ -368,30 +395,276 @@ impl GaussianMixture<'_> {
                     hits.push((n.index, n.distance_squared));
                 });
             }
-            let mut sum = 0.0;
-            for h in hits.iter_mut() {
-                h.1 = soa.a[h.0] * exp_nonpositive(-h.1 * g);
-                sum += h.1;
-            }
-            let den = sum + self.outlier;
-            let (inv, log) = denominator_terms(den);
-            let inv = inv * copies;
-            let mut row_total = 0.0;
-            for &(j, k) in &hits {
-                let p = k * inv;
-                partial.p1[j] += p;
-                let px = &mut partial.px[j];
-                px[0] += p * x.x;
-                px[1] += p * x.y;
-                px[2] += p * x.z;
-                row_total += p;
-            }
-            partial.pt1.push(row_total);
-            partial.sum_log += copies * log;
-            partial.pairs += hits.len() as u64;
+            self.accumulate_hits(&mut partial, x, &mut hits, copies, g, soa);
         }
         partial
     }
+
+    /// Adds one target's truncated kernel row (`hits`: component index and
+    /// squared distance, overwritten with the kernel values).
+    fn accumulate_hits(
+        &self,
+        partial: &mut Partial,
+        x: &Point3<f64>,
+        hits: &mut [(usize, f64)],
+        copies: f64,
+        g: f64,
+        soa: &Soa,
+    ) {
+        let mut sum = 0.0;
+        for h in hits.iter_mut() {
+            h.1 = soa.a[h.0] * exp_nonpositive(-h.1 * g);
+            sum += h.1;
+        }
+        let (inv, log) = denominator_terms(sum + self.outlier);
+        let inv = inv * copies;
+        for &(j, k) in hits.iter() {
+            let p = k * inv;
+            partial.p1[j] += p;
+            partial.px[0][j] += p * x.x;
+            partial.px[1][j] += p * x.y;
+            partial.px[2][j] += p * x.z;
+        }
+        partial.pt1.push(sum * inv);
+        partial.sum_log += copies * log;
+        partial.pairs += hits.len() as u64;
+    }
+
+    /// The truncated E-step ([`EStepMode::Truncated`]) with candidate pairs
+    /// kept in `cache` between calls (a Verlet list): each target's list holds
+    /// the components within the truncation radius plus a skin, so while the
+    /// components have moved less than the skin and σ has not grown, the
+    /// pairs within the current radius are all in it and no tree is queried.
+    /// The pairs summed are exactly those of the uncached mode; only their
+    /// order (hence the last bits of the sums) differs. Pass the same cache
+    /// for the same targets across an EM run.
+    ///
+    /// # Errors
+    /// As [`Self::e_step`].
+    pub fn e_step_truncated_cached(
+        &self,
+        targets: &[Point3<f64>],
+        epsilon: f64,
+        cache: &mut PairCache,
+        cancel: &CancelFlag,
+    ) -> Result<Responsibilities, RegistrationError> {
+        self.check(targets)?;
+        if !(epsilon > 0.0 && epsilon < 1.0) {
+            return Err(RegistrationError::InvalidParameter {
+                name: "kdtree_epsilon",
+                reason: "must lie in (0, 1)".into(),
+            });
+        }
+        let m = self.centres.len();
+        let soa = Soa {
+            x: Vec::new(),
+            y: Vec::new(),
+            z: Vec::new(),
+            a: match self.weights {
+                Some(w) => w.to_vec(),
+                None => vec![1.0; m],
+            },
+        };
+        let cutoff2 = 2.0 * self.sigma2 * (1.0 / epsilon).ln();
+        let optimistic = (cutoff2 + 2.0 * self.sigma2).sqrt();
+        let moved = match cache.covers(self.centres, targets.len(), epsilon, optimistic) {
+            Some(moved) => moved,
+            None => {
+                cache.rebuild(self.centres, targets, epsilon, optimistic, cancel)?;
+                0.0
+            }
+        };
+        let fallback_tree: std::sync::OnceLock<Result<KdTree, RegistrationError>> =
+            std::sync::OnceLock::new();
+        let g = self.inv_two_sigma2();
+        let optimistic2 = optimistic * optimistic;
+        let cache = &*cache;
+        let blocks: Vec<(usize, &[Point3<f64>])> = targets
+            .chunks(TARGETS_PER_BLOCK)
+            .enumerate()
+            .map(|(i, b)| (i * TARGETS_PER_BLOCK, b))
+            .collect();
+        let partials: Vec<Result<Partial, RegistrationError>> = blocks
+            .par_iter()
+            .map(|&(offset, block)| {
+                if cancel.is_cancelled() {
+                    return Err(RegistrationError::Cancelled);
+                }
+                let mut partial = Partial::new(m, block.len());
+                let mut hits: Vec<(usize, f64)> = Vec::new();
+                for (i, x) in block.iter().enumerate() {
+                    hits.clear();
+                    let mut nearest2 = f64::INFINITY;
+                    for &j in cache.candidates(offset + i) {
+                        let d2 = (x - self.centres[j as usize]).norm_squared();
+                        nearest2 = nearest2.min(d2);
+                        hits.push((j as usize, d2));
+                    }
+                    // the uncached rule's radius: relative to the nearest
+                    // component when none lies within √2·σ
+                    let radius2 = if nearest2 > 2.0 * self.sigma2 {
+                        nearest2 + cutoff2
+                    } else {
+                        optimistic2
+                    };
+                    // every component within the radius now was within
+                    // radius + moved of its anchor, so it is in the list
+                    // (and so is the nearest one) while that is ≤ reach
+                    let complete = radius2.sqrt() + moved <= cache.reach;
+                    if complete {
+                        hits.retain(|h| h.1 <= radius2);
+                    } else {
+                        // isolated target: the uncached rule, on a tree of
+                        // the current centres (built once, only if needed)
+                        let tree = fallback_tree
+                            .get_or_init(|| {
+                                KdTree::new(self.centres).map_err(|e| {
+                                    RegistrationError::Numerical(format!(
+                                        "k-d tree over components: {e}"
+                                    ))
+                                })
+                            })
+                            .as_ref()
+                            .map_err(Clone::clone)?;
+                        hits.clear();
+                        let d2 = tree.nearest(x).distance_squared;
+                        tree.for_each_within_radius(x, (d2 + cutoff2).sqrt(), |n| {
+                            hits.push((n.index, n.distance_squared));
+                        });
+                    }
+                    let copies = 1.0;
+                    self.accumulate_hits(&mut partial, x, &mut hits, copies, g, &soa);
+                }
+                Ok(partial)
+            })
+            .collect();
+        merge_partials(m, targets.len(), partials)
+    }
+}
+
+/// Candidate component lists per target, kept between truncated E-steps.
+///
+/// Built with radius `reach = (1 + skin) · r` for truncation radius `r`;
+/// reused while `r + (largest component move since the build) ≤ reach` and
+/// `r` has not shrunk below half of `reach` (stale lists cost time).
+#[derive(Debug, Clone, Default)]
+pub struct PairCache {
+    anchor: Vec<Point3<f64>>,
+    epsilon: f64,
+    reach: f64,
+    starts: Vec<usize>,
+    neighbours: Vec<u32>,
+    /// How many times the lists were (re)built.
+    pub rebuilds: usize,
+}
+
+/// Extra radius of the cached lists, as a fraction of the truncation radius.
+const PAIR_CACHE_SKIN: f64 = 0.3;
+
+impl PairCache {
+    /// The largest component move since the build when the lists still hold
+    /// every pair within `radius`; `None` when they must be rebuilt.
+    fn covers(
+        &self,
+        centres: &[Point3<f64>],
+        targets: usize,
+        epsilon: f64,
+        radius: f64,
+    ) -> Option<f64> {
+        if self.anchor.len() != centres.len()
+            || self.starts.len() != targets + 1
+            || self.epsilon != epsilon
+            || radius < 0.5 * self.reach
+        {
+            return None;
+        }
+        let moved = self
+            .anchor
+            .iter()
+            .zip(centres)
+            .map(|(a, c)| (a - c).norm_squared())
+            .fold(0.0, f64::max)
+            .sqrt();
+        (radius + moved <= self.reach).then_some(moved)
+    }
+
+    fn rebuild(
+        &mut self,
+        centres: &[Point3<f64>],
+        targets: &[Point3<f64>],
+        epsilon: f64,
+        radius: f64,
+        cancel: &CancelFlag,
+    ) -> Result<(), RegistrationError> {
+        let tree = KdTree::new(centres)
+            .map_err(|e| RegistrationError::Numerical(format!("k-d tree over components: {e}")))?;
+        let reach = radius * (1.0 + PAIR_CACHE_SKIN);
+        let lists: Vec<Result<Vec<Vec<u32>>, RegistrationError>> = targets
+            .par_chunks(TARGETS_PER_BLOCK)
+            .map(|block| {
+                if cancel.is_cancelled() {
+                    return Err(RegistrationError::Cancelled);
+                }
+                Ok(block
+                    .iter()
+                    .map(|x| {
+                        let mut list = Vec::new();
+                        tree.for_each_within_radius(x, reach, |n| list.push(n.index as u32));
+                        list
+                    })
+                    .collect())
+            })
+            .collect();
+        self.starts.clear();
+        self.neighbours.clear();
+        self.starts.push(0);
+        for block in lists {
+            for list in block? {
+                self.neighbours.extend_from_slice(&list);
+                self.starts.push(self.neighbours.len());
+            }
+        }
+        self.anchor = centres.to_vec();
+        self.epsilon = epsilon;
+        self.reach = reach;
+        self.rebuilds += 1;
+        Ok(())
+    }
+
+    fn candidates(&self, target: usize) -> &[u32] {
+        &self.neighbours[self.starts[target]..self.starts[target + 1]]
+    }
+}
+
+/// Combines per-block partial sums in block order (deterministic for any
+/// thread count).
+fn merge_partials(
+    m: usize,
+    n: usize,
+    partials: Vec<Result<Partial, RegistrationError>>,
+) -> Result<Responsibilities, RegistrationError> {
+    let mut out = Responsibilities {
+        p1: vec![0.0; m],
+        pt1: Vec::with_capacity(n),
+        px: vec![Vector3::zeros(); m],
+        total: 0.0,
+        sum_log_denominator: 0.0,
+        pairs_evaluated: 0,
+    };
+    for partial in partials {
+        let partial = partial?;
+        for (acc, v) in out.p1.iter_mut().zip(&partial.p1) {
+            *acc += v;
+        }
+        for (j, acc) in out.px.iter_mut().enumerate() {
+            *acc += Vector3::new(partial.px[0][j], partial.px[1][j], partial.px[2][j]);
+        }
+        out.pt1.extend_from_slice(&partial.pt1);
+        out.sum_log_denominator += partial.sum_log;
+        out.pairs_evaluated += partial.pairs;
+    }
+    out.total = out.pt1.iter().sum();
+    Ok(out)
 }
 
 /// `1/den` and `ln den`, with a zero denominator (every kernel underflowed
@@ -408,29 +681,27 @@ impl Partial {
     fn new(m: usize, n: usize) -> Self {
         Partial {
             p1: vec![0.0; m],
-            px: vec![[0.0; 3]; m],
+            px: [vec![0.0; m], vec![0.0; m], vec![0.0; m]],
             pt1: Vec::with_capacity(n),
             sum_log: 0.0,
             pairs: 0,
         }
     }
+}
 
-    /// Adds one target's kernel row; `copies` is its multiplicity.
-    fn add_dense_row(&mut self, x: &Point3<f64>, row: &[f64], den: f64, copies: f64) {
-        let (inv, log) = denominator_terms(den);
-        let (inv, log) = (inv * copies, log * copies);
-        let mut row_total = 0.0;
-        for ((p1, px), &k) in self.p1.iter_mut().zip(self.px.iter_mut()).zip(row) {
-            let p = k * inv;
-            *p1 += p;
-            px[0] += p * x.x;
-            px[1] += p * x.y;
-            px[2] += p * x.z;
-            row_total += p;
+/// `Σ v` in eight interleaved partial sums (a vectorisable reduction; the
+/// order is fixed by the length only, so results stay deterministic).
+#[inline(always)]
+fn lane_sum(values: &[f64]) -> f64 {
+    let mut lanes = [0.0f64; 8];
+    let chunks = values.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().sum();
+    for chunk in chunks {
+        for (lane, v) in lanes.iter_mut().zip(chunk) {
+            *lane += v;
         }
-        self.pt1.push(row_total);
-        self.sum_log += log;
     }
+    lanes.iter().sum::<f64>() + tail
 }
 
 /// `eˣ` for `x ≤ 0`, written branch-free so the exact E-step's inner loop

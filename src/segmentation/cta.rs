@@ -108,19 +108,42 @@ fn probabilities_to_labels(frame: &SliceFrame, classes: usize, probs: &[f32], la
     }
 }
 
+/// CTA labels after inference and clean-up, before the surfaces are extracted.
+#[derive(Debug, Clone)]
+pub struct CtaLabels {
+    /// Labels on the CTA grid: 0 background, 1 LV epicardial region, 2 RV region;
+    /// each class reduced to its largest component with its holes filled.
+    pub labels: Volume<u8>,
+    /// The model that produced them.
+    pub model: ModelVersion,
+}
+
 /// Segments the LV and RV epicardial regions of a CTA volume (HU) and extracts their
-/// surfaces.
+/// surfaces: [`segment_cta_labels`] then [`cta_surfaces`].
+///
+/// # Errors
+/// As those two functions.
+pub fn segment_cta(
+    volume: &Volume<f32>,
+    models: &mut Models,
+    options: &SegmentOptions,
+) -> Result<CtaSegmentation, SegmentationError> {
+    cta_surfaces(segment_cta_labels(volume, models, options)?, options)
+}
+
+/// The CTA U-Net slice by slice, the probabilities read back onto every voxel, then
+/// per class the largest 3D component with its holes filled.
 ///
 /// # Errors
 /// [`SegmentationError::IncompatibleModel`] for a card with other classes,
 /// [`SegmentationError::Runtime`] when inference fails,
 /// [`SegmentationError::NotFound`] when a structure is absent,
 /// [`SegmentationError::Cancelled`].
-pub fn segment_cta(
+pub fn segment_cta_labels(
     volume: &Volume<f32>,
     models: &mut Models,
     options: &SegmentOptions,
-) -> Result<CtaSegmentation, SegmentationError> {
+) -> Result<CtaLabels, SegmentationError> {
     let model = &mut models.cta;
     check_cta_card(model.card())?;
     let card = model.card().clone();
@@ -148,14 +171,37 @@ pub fn segment_cta(
                 probabilities_to_labels(&frame, classes, slice_probs, slice_labels)
             });
     }
+    // LV first, then RV: the RV clean-up never touches LV voxels, so the LV
+    // surface does not depend on it
+    for label in [CTA_LV_LABEL, CTA_RV_LABEL] {
+        keep_largest_component(&mut labels, label);
+        fill_holes(&mut labels, label);
+    }
+    Ok(CtaLabels {
+        labels,
+        model: models.cta.version(),
+    })
+}
+
+/// The LV and RV epicardial surfaces of cleaned CTA labels, LPS mm, uniformly
+/// downsampled to `options.surface.target_points`.
+///
+/// # Errors
+/// [`SegmentationError::NotFound`] when a class has no surface (absent from the
+/// labels); [`SegmentationError::Cancelled`].
+pub fn cta_surfaces(
+    labels: CtaLabels,
+    options: &SegmentOptions,
+) -> Result<CtaSegmentation, SegmentationError> {
     let mut surfaces = Vec::new();
     for (label, name) in [
         (CTA_LV_LABEL, "LV epicardial region"),
         (CTA_RV_LABEL, "RV epicardial region"),
     ] {
-        keep_largest_component(&mut labels, label);
-        fill_holes(&mut labels, label);
-        let pts = surface_points(&labels, label, options.surface.smoothing_voxels);
+        if options.cancel.is_cancelled() {
+            return Err(SegmentationError::Cancelled);
+        }
+        let pts = surface_points(&labels.labels, label, options.surface.smoothing_voxels);
         if pts.is_empty() {
             return Err(SegmentationError::NotFound {
                 structure: name.into(),
@@ -166,10 +212,10 @@ pub fn segment_cta(
     let rv_surface = surfaces.pop().unwrap_or_default();
     let lv_surface = surfaces.pop().unwrap_or_default();
     Ok(CtaSegmentation {
-        labels,
+        labels: labels.labels,
         lv_surface,
         rv_surface,
-        model: models.cta.version(),
+        model: labels.model,
     })
 }
 

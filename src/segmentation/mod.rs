@@ -24,7 +24,10 @@ pub mod spect;
 pub mod surface;
 
 pub use card::{CardError, ModelCard, Normalisation};
-pub use cta::{segment_cta, CtaSegmentation, CTA_LV_LABEL, CTA_RV_LABEL};
+pub use cta::{
+    cta_surfaces, segment_cta, segment_cta_labels, CtaLabels, CtaSegmentation, CTA_LV_LABEL,
+    CTA_RV_LABEL,
+};
 pub use lv_frame::LvFrame;
 pub use runtime::{ModelPool, ModelVersion, Models, ModelsConfig, OrtRuntime, RuntimeError};
 pub use spect::{segment_spect, SpectSegmentation, SPECT_LV_LABEL};

@@ -19,7 +19,7 @@ pub mod rigid;
 pub use affine::CpdAffine;
 pub use rigid::CpdRigid;
 
-use super::gmm::{EStepMode, GaussianMixture};
+use super::gmm::{EStepMode, GaussianMixture, PairCache};
 use super::icp::{invalid, rms_residual, validate_inputs};
 use super::procrustes::WeightedMoments;
 use super::{affine_matrix, Diagnostics, Registration, RegistrationError, Transform};
@@ -175,6 +175,7 @@ where
     // not tried again
     let mut clustering = settings.cluster_cell_fraction > 0.0;
     let mut clustered_iterations = 0;
+    let mut pair_cache = PairCache::default();
     while iterations < settings.max_iterations {
         if cancel.is_cancelled() {
             return Err(RegistrationError::Cancelled);
@@ -214,7 +215,12 @@ where
                     weights: None,
                     outlier,
                 };
-                let resp = mixture.e_step(&x, mode, cancel)?;
+                let resp = match mode {
+                    EStepMode::Truncated { epsilon } => {
+                        mixture.e_step_truncated_cached(&x, epsilon, &mut pair_cache, cancel)?
+                    }
+                    EStepMode::Exact => mixture.e_step(&x, mode, cancel)?,
+                };
                 // negative log-likelihood up to a constant (the reference's L)
                 let nll = -resp.sum_log_denominator + 1.5 * n * sigma2.ln();
                 (resp.moments(&y, &x)?, Some(nll))
