@@ -126,7 +126,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
     }
 }
 
-fn progress_line(n: usize, total: usize, o: &CaseOutcome) {
+/// One progress line per finished case, with elapsed time and the remaining
+/// time extrapolated from the cases done so far.
+fn progress_line(started: Instant, n: usize, total: usize, o: &CaseOutcome) {
+    let elapsed = started.elapsed().as_secs_f64();
+    let eta = elapsed / n.max(1) as f64 * total.saturating_sub(n) as f64;
     let failed = o.rows.iter().filter(|r| r.ae_deg.is_none()).count();
     let no_dice = o.rows.iter().filter(|r| r.dice.is_none()).count();
     let mean = |coarse: bool| {
@@ -147,7 +151,9 @@ fn progress_line(n: usize, total: usize, o: &CaseOutcome) {
     let seg = o.rows.iter().find_map(|r| r.segmentation_s);
     let f = |v: Option<f64>, unit: &str| v.map_or("-".into(), |v| format!("{v:.1}{unit}"));
     eprintln!(
-        "[{n}/{total}] {}: {:.1} s (segmentation {}), mean AE coarse {} / no coarse {}, best MPE {}, {} of {} rows failed, {} without Dice{}",
+        "[{n}/{total}, {:.0} s elapsed, ~{:.0} s left] {}: {:.1} s (segmentation {}), mean AE coarse {} / no coarse {}, best MPE {}, {} of {} rows failed, {} without Dice{}",
+        elapsed,
+        eta,
         o.case,
         o.seconds,
         f(seg, " s"),
@@ -206,7 +212,9 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
         runtime.version()
     );
     let t = Instant::now();
-    let rows = evaluate_cohort(&cases, &pool, &settings, threads, &progress_line);
+    let rows = evaluate_cohort(&cases, &pool, &settings, threads, &|n, total, o| {
+        progress_line(t, n, total, o)
+    });
     let heading = format!(
         "Cohort evaluation: {} ({} cases, {:.0} s wall on {threads} workers)",
         cohort.display(),

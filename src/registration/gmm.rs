@@ -872,6 +872,43 @@ mod tests {
         }
     }
 
+    /// The cached lists give the uncached truncated result while the
+    /// components drift, σ shrinks, grows and shrinks again, with targets
+    /// far from every component (the nearest-relative radius) included.
+    #[test]
+    fn cached_truncated_e_step_equals_uncached_as_components_move() {
+        let mut targets = random_cloud(1500, 13, 20.0);
+        targets.push(Point3::new(300.0, 0.0, 0.0));
+        let base = random_cloud(500, 14, 20.0);
+        let mut cache = PairCache::default();
+        let cancel = CancelFlag::new();
+        for (step, sigma2) in [2.0, 1.8, 1.5, 1.5, 1.4, 4.0, 3.9, 0.9].iter().enumerate() {
+            let shift = Vector3::new(0.05, -0.03, 0.02) * step as f64;
+            let centres: Vec<Point3<f64>> = base.iter().map(|p| p + shift).collect();
+            let g = GaussianMixture {
+                centres: &centres,
+                sigma2: *sigma2,
+                weights: None,
+                outlier: 1e-4,
+            };
+            let want = g
+                .e_step(&targets, EStepMode::Truncated { epsilon: 1e-8 }, &cancel)
+                .unwrap();
+            let got = g
+                .e_step_truncated_cached(&targets, 1e-8, &mut cache, &cancel)
+                .unwrap();
+            assert_eq!(got.pairs_evaluated, want.pairs_evaluated, "step {step}");
+            assert!(max_abs_diff(&got.p1, &want.p1) < 1e-12);
+            assert!(max_abs_diff(&got.pt1, &want.pt1) < 1e-12);
+            assert!((got.sum_log_denominator - want.sum_log_denominator).abs() < 1e-9);
+        }
+        assert!(
+            cache.rebuilds >= 2 && cache.rebuilds < 7,
+            "{}",
+            cache.rebuilds
+        );
+    }
+
     /// A target of multiplicity c is c coincident targets, in both modes.
     #[test]
     fn weighted_targets_equal_repeated_targets() {
