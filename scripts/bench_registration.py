@@ -17,6 +17,7 @@ models keep the warp's non-affine part) and RMS nearest-target distance.
 Usage: python3 scripts/bench_registration.py [--target-points 10000]
        [--source-points 3000] [--cardiofuse target/release/cardiofuse]
        [--skip-slow]   (skip the dense probreg/pycpd CPD runs)
+       [--only "probreg cpd affine"]...   (only peers whose name contains the text)
 """
 import argparse
 import json
@@ -100,6 +101,8 @@ def main():
     ap.add_argument("--source-points", type=int, default=3000)
     ap.add_argument("--cardiofuse", default=str(ROOT / "target" / "release" / "cardiofuse"))
     ap.add_argument("--skip-slow", action="store_true")
+    ap.add_argument("--only", action="append", default=[],
+                    help="run only the peers whose name contains this text (repeatable)")
     args = ap.parse_args()
 
     source, target, truth = make_case(np, args.target_points, args.source_points)
@@ -169,6 +172,8 @@ def main():
     done = {}
     for method, params, peer, runner, slow in cases:
         if slow and args.skip_slow:
+            continue
+        if args.only and not any(o in peer for o in args.only):
             continue
         if method not in done:
             done[method] = cardiofuse(method, params)

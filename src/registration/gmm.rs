@@ -252,12 +252,7 @@ impl GaussianMixture<'_> {
                 Some((tree, 2.0 * self.sigma2 * (1.0 / epsilon).ln()))
             }
         };
-        let blocks: Vec<(usize, &[Point3<f64>])> = targets
-            .chunks(TARGETS_PER_BLOCK)
-            .enumerate()
-            .map(|(i, b)| (i * TARGETS_PER_BLOCK, b))
-            .collect();
-        let partials: Vec<Result<Partial, RegistrationError>> = blocks
+        let partials: Vec<Result<Partial, RegistrationError>> = target_blocks(targets)
             .par_iter()
             .map(|&(offset, block)| {
                 if cancel.is_cancelled() {
@@ -479,12 +474,7 @@ impl GaussianMixture<'_> {
         let g = self.inv_two_sigma2();
         let optimistic2 = optimistic * optimistic;
         let cache = &*cache;
-        let blocks: Vec<(usize, &[Point3<f64>])> = targets
-            .chunks(TARGETS_PER_BLOCK)
-            .enumerate()
-            .map(|(i, b)| (i * TARGETS_PER_BLOCK, b))
-            .collect();
-        let partials: Vec<Result<Partial, RegistrationError>> = blocks
+        let partials: Vec<Result<Partial, RegistrationError>> = target_blocks(targets)
             .par_iter()
             .map(|&(offset, block)| {
                 if cancel.is_cancelled() {
@@ -634,6 +624,15 @@ impl PairCache {
     fn candidates(&self, target: usize) -> &[u32] {
         &self.neighbours[self.starts[target]..self.starts[target + 1]]
     }
+}
+
+/// The targets cut into fixed blocks, each with the index of its first target.
+fn target_blocks(targets: &[Point3<f64>]) -> Vec<(usize, &[Point3<f64>])> {
+    targets
+        .chunks(TARGETS_PER_BLOCK)
+        .enumerate()
+        .map(|(i, b)| (i * TARGETS_PER_BLOCK, b))
+        .collect()
 }
 
 /// Combines per-block partial sums in block order (deterministic for any

@@ -29,3 +29,11 @@ pub(crate) fn noisy_with_outliers(
         seed,
     )
 }
+
+/// Largest distance (mm) between the images of `points` under two transforms.
+pub(crate) fn max_gap(a: &Transform, b: &Transform, points: &[Point3<f64>]) -> f64 {
+    points
+        .iter()
+        .map(|p| (a.apply(p) - b.apply(p)).norm())
+        .fold(0.0, f64::max)
+}

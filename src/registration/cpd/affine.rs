@@ -136,10 +136,7 @@ mod tests {
         let b = CpdAffine::default()
             .register(&source, &target, &cancel)
             .unwrap();
-        let worst = clean
-            .iter()
-            .map(|p| (a.transform.apply(p) - b.transform.apply(p)).norm())
-            .fold(0.0, f64::max);
+        let worst = crate::registration::testing::max_gap(&a.transform, &b.transform, &clean);
         assert!(worst < 0.01, "full vs clustered differ by {worst} mm");
     }
 
