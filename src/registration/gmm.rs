@@ -390,7 +390,7 @@ impl GaussianMixture<'_> {
                     hits.push((n.index, n.distance_squared));
                 });
             }
-            self.accumulate_hits(&mut partial, x, &mut hits, copies, g, soa);
+            self.accumulate_hits(&mut partial, x, &mut hits, copies, g, &soa.a);
         }
         partial
     }
@@ -404,11 +404,11 @@ impl GaussianMixture<'_> {
         hits: &mut [(usize, f64)],
         copies: f64,
         g: f64,
-        soa: &Soa,
+        weights: &[f64],
     ) {
         let mut sum = 0.0;
         for h in hits.iter_mut() {
-            h.1 = soa.a[h.0] * exp_nonpositive(-h.1 * g);
+            h.1 = weights[h.0] * exp_nonpositive(-h.1 * g);
             sum += h.1;
         }
         let (inv, log) = denominator_terms(sum + self.outlier);
@@ -451,14 +451,9 @@ impl GaussianMixture<'_> {
             });
         }
         let m = self.centres.len();
-        let soa = Soa {
-            x: Vec::new(),
-            y: Vec::new(),
-            z: Vec::new(),
-            a: match self.weights {
-                Some(w) => w.to_vec(),
-                None => vec![1.0; m],
-            },
+        let weights = match self.weights {
+            Some(w) => w.to_vec(),
+            None => vec![1.0; m],
         };
         let cutoff2 = 2.0 * self.sigma2 * (1.0 / epsilon).ln();
         let optimistic = (cutoff2 + 2.0 * self.sigma2).sqrt();
@@ -522,8 +517,7 @@ impl GaussianMixture<'_> {
                             hits.push((n.index, n.distance_squared));
                         });
                     }
-                    let copies = 1.0;
-                    self.accumulate_hits(&mut partial, x, &mut hits, copies, g, &soa);
+                    self.accumulate_hits(&mut partial, x, &mut hits, 1.0, g, &weights);
                 }
                 Ok(partial)
             })
