@@ -9,7 +9,9 @@
 //!
 //! `cargo bench --bench registration [-- [--quick] [--repeats N] [--sweep]]`:
 //! `--quick` skips 50k/15k, `--repeats` sets the runs per figure (median;
-//! default 3), `--sweep` adds CPD timings over `kdtree_sigma_fraction`.
+//! default 3), `--sweep` adds CPD timings over `kdtree_sigma_fraction`,
+//! `--only NAME` (repeatable) runs only those methods, `--threads N` only that
+//! thread count.
 //!
 //! Columns: wall time (median of 3), iterations, true-correspondence error
 //! (mean |T(s) − T_true(s)| over source points, mm; rigid models cannot undo
@@ -105,16 +107,28 @@ fn main() {
         "{:<11} {:>7} {:>6} {:>2} {:>9} {:>5} {:>9} {:>9}",
         "method", "target", "source", "th", "time_s", "iter", "true_mm", "rmse_mm"
     );
+    let values_of = |flag: &str| -> Vec<&String> {
+        args.windows(2)
+            .filter(|w| w[0] == flag)
+            .map(|w| &w[1])
+            .collect()
+    };
+    let only = values_of("--only");
     let methods: Vec<Method> = Method::NAMES
         .iter()
+        .filter(|n| only.is_empty() || only.iter().any(|o| o.as_str() == **n))
         .map(|n| Method::from_name(n, None).expect("registered method"))
         .collect();
+    let thread_counts: Vec<usize> = match values_of("--threads").first() {
+        Some(t) => vec![t.parse().expect("--threads takes a number")],
+        None => vec![1, 2],
+    };
     let small = if smoke {
         case(1_000, 300)
     } else {
         case(10_000, 3_000)
     };
-    for threads in [1, 2] {
+    for &threads in &thread_counts {
         for m in &methods {
             run(&small, m, threads, repeats);
         }

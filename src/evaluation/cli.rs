@@ -48,6 +48,11 @@ pub struct CohortEvalArgs {
     /// cpd-affine, bcpd++, ffd, clureg (default parameters).
     #[arg(long, default_value = "all")]
     pub methods: String,
+    /// Method parameters: a JSON object from method name to its parameters
+    /// (as `register --params`), or `@FILE` to read it from a file; methods
+    /// not named keep their defaults.
+    #[arg(long)]
+    pub method_params: Option<String>,
     /// Only the rows without the coarse stage (Table 2). Default: both settings.
     #[arg(long, conflicts_with = "coarse_only")]
     pub no_coarse: bool,
@@ -86,6 +91,42 @@ pub struct TablesArgs {
     /// Output folder (default: the CSV's folder).
     #[arg(long)]
     pub out: Option<PathBuf>,
+}
+
+/// Parses `--methods` with the parameters of `--method-params` (JSON text,
+/// or `@FILE`): every key must be one of the methods asked for.
+///
+/// # Errors
+/// As [`parse_methods`]; unreadable or malformed parameters, or parameters
+/// for a method not asked for.
+pub fn parse_methods_with_params(spec: &str, params: Option<&str>) -> Result<Vec<Method>> {
+    let methods = parse_methods(spec)?;
+    let Some(params) = params else {
+        return Ok(methods);
+    };
+    let text = match params.strip_prefix('@') {
+        Some(path) => std::fs::read_to_string(path)
+            .with_context(|| format!("reading --method-params file {path}"))?,
+        None => params.to_string(),
+    };
+    let serde_json::Value::Object(map) =
+        serde_json::from_str(&text).context("--method-params is not valid JSON")?
+    else {
+        bail!("--method-params must be a JSON object from method name to parameters");
+    };
+    for key in map.keys() {
+        if !methods.iter().any(|m| m.name() == key) {
+            bail!("--method-params names {key:?}, which is not among --methods");
+        }
+    }
+    methods
+        .into_iter()
+        .map(|m| match map.get(m.name()) {
+            Some(p) => Method::from_name(m.name(), Some(p.clone()))
+                .with_context(|| format!("--method-params for {}", m.name())),
+            None => Ok(m),
+        })
+        .collect()
 }
 
 /// Parses `--methods`.
@@ -175,7 +216,7 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
     let Some(cohort) = &args.cohort else {
         bail!("--cohort DIR is required");
     };
-    let methods = parse_methods(&args.methods)?;
+    let methods = parse_methods_with_params(&args.methods, args.method_params.as_deref())?;
     let mut cases = list_cases(cohort)?;
     if let Some(limit) = args.limit {
         cases.truncate(limit.max(1));
@@ -298,6 +339,19 @@ mod tests {
         let a = parse(&["segmentation", "--cohort", "/c"]).unwrap();
         assert!(matches!(a.command, Some(EvalCommand::Segmentation(_))));
         assert!(parse(&["--cohort", "/c", "--no-coarse", "--coarse-only"]).is_err());
+    }
+
+    #[test]
+    fn method_params_apply_to_the_named_methods_only() {
+        let methods =
+            parse_methods_with_params("icp,bcpd++", Some(r#"{"bcpd++": {"lambda": 200.0}}"#))
+                .unwrap();
+        assert_eq!(methods[0], Method::from_name("icp", None).unwrap());
+        assert_eq!(methods[1].params_json()["lambda"], 200.0);
+        // a method not asked for, an unknown parameter, not an object: refused
+        assert!(parse_methods_with_params("icp", Some(r#"{"bcpd++": {}}"#)).is_err());
+        assert!(parse_methods_with_params("icp", Some(r#"{"icp": {"nope": 1}}"#)).is_err());
+        assert!(parse_methods_with_params("icp", Some("[1]")).is_err());
     }
 
     #[test]

@@ -61,6 +61,14 @@ pub struct InverseConsistency {
     pub nodes: usize,
     /// Cell centres evaluated.
     pub cell_centres: usize,
+    /// Inversion-lattice nodes where `T⁻¹` has no solution (the displacement
+    /// folds there); their `d` was filled in from the neighbouring nodes, so
+    /// the errors above include them. 0 for a map that does not fold.
+    #[serde(default)]
+    pub folded_nodes: usize,
+    /// Largest remaining residual of those failed inversions (mm; 0 when none).
+    #[serde(default)]
+    pub folded_residual_max_mm: f64,
 }
 
 /// CTA point → SPECT point, or why not.
@@ -68,30 +76,41 @@ type InverseFn<'a> = dyn Fn(&Point3<f64>) -> Result<Point3<f64>, crate::registra
     + Sync
     + 'a;
 
+/// Nodes where the inverse failed: their linear indices and the worst residual.
+#[derive(Debug, Default)]
+struct Folds {
+    nodes: Vec<usize>,
+    worst_residual_mm: f64,
+}
+
+/// Most inversion-lattice nodes, as a fraction, that may fold before the map
+/// is refused: a few isolated folds (a non-rigid field's kernel tails far from
+/// the heart) are filled from their neighbours; more means the registration
+/// itself is broken.
+pub const MAX_FOLDED_FRACTION: f64 = 0.01;
+
 /// `d = T⁻¹(x) − x` at the nodes `offset + (i, j, k)` for `(i, j, k) < dims`,
-/// `i` fastest; parallel over `k`.
+/// `i` fastest; parallel over `k`. Nodes whose inverse fails hold zero and
+/// are listed in the returned [`Folds`].
 ///
 /// # Errors
-/// [`FusionError::NotInvertible`] with the failed node count and worst residual,
-/// or [`FusionError::Cancelled`].
+/// [`FusionError::Cancelled`].
 fn solve_nodes(
     node_to_world: &nalgebra::Matrix4<f64>,
     dims: [usize; 3],
     offset: [i64; 3],
     inverse: &InverseFn<'_>,
     cancel: &CancelFlag,
-) -> Result<Vec<[f32; 3]>, FusionError> {
-    type SliceResult = Result<Vec<[f32; 3]>, (usize, f64)>;
+) -> Result<(Vec<[f32; 3]>, Folds), FusionError> {
     let [nx, ny, nz] = dims;
-    let slices: Vec<Option<SliceResult>> = (0..nz)
+    let slices: Vec<Option<(Vec<[f32; 3]>, Folds)>> = (0..nz)
         .into_par_iter()
         .map(|k| {
             if cancel.is_cancelled() {
                 return None;
             }
             let mut out = Vec::with_capacity(nx * ny);
-            let mut failed = 0usize;
-            let mut worst = 0.0f64;
+            let mut folds = Folds::default();
             for j in 0..ny {
                 for i in 0..nx {
                     let index = Point3::new(
@@ -106,46 +125,89 @@ fn solve_nodes(
                             out.push([d.x as f32, d.y as f32, d.z as f32]);
                         }
                         Err(e) => {
-                            failed += 1;
                             let r = match e {
                                 crate::registration::transform::InverseError::NotConverged {
                                     residual_mm,
                                 } => residual_mm,
                                 _ => f64::INFINITY,
                             };
-                            worst = worst.max(r);
+                            folds.worst_residual_mm = folds.worst_residual_mm.max(r);
+                            folds.nodes.push(i + nx * (j + ny * k));
                             out.push([0.0; 3]);
                         }
                     }
                 }
             }
-            Some(if failed == 0 {
-                Ok(out)
-            } else {
-                Err((failed, worst))
-            })
+            Some((out, folds))
         })
         .collect();
     let mut vectors = Vec::with_capacity(nx * ny * nz);
-    let mut failed_nodes = 0;
-    let mut worst_residual_mm = 0.0f64;
+    let mut folds = Folds::default();
     for s in slices {
-        match s {
-            None => return Err(FusionError::Cancelled),
-            Some(Ok(v)) => vectors.extend(v),
-            Some(Err((n, r))) => {
-                failed_nodes += n;
-                worst_residual_mm = worst_residual_mm.max(r);
+        let (v, f) = s.ok_or(FusionError::Cancelled)?;
+        vectors.extend(v);
+        folds.nodes.extend(f.nodes);
+        folds.worst_residual_mm = folds.worst_residual_mm.max(f.worst_residual_mm);
+    }
+    Ok((vectors, folds))
+}
+
+/// Fills the folded nodes with the mean of their already-known face
+/// neighbours, sweeping until every one is known (a fold cluster fills from
+/// its rim inwards). Deterministic: each sweep reads only the previous one.
+fn fill_folded(vectors: &mut [[f32; 3]], dims: [usize; 3], folded: &[usize]) {
+    let [nx, ny, nz] = dims;
+    let mut known = vec![true; vectors.len()];
+    for &n in folded {
+        known[n] = false;
+    }
+    let mut pending: Vec<usize> = folded.to_vec();
+    while !pending.is_empty() {
+        let mut filled = Vec::new();
+        for &n in &pending {
+            let (i, j, k) = (n % nx, (n / nx) % ny, n / (nx * ny));
+            let mut sum = [0.0f64; 3];
+            let mut count = 0;
+            let mut visit = |m: usize| {
+                if known[m] {
+                    for (s, v) in sum.iter_mut().zip(vectors[m]) {
+                        *s += v as f64;
+                    }
+                    count += 1;
+                }
+            };
+            if i > 0 {
+                visit(n - 1);
+            }
+            if i + 1 < nx {
+                visit(n + 1);
+            }
+            if j > 0 {
+                visit(n - nx);
+            }
+            if j + 1 < ny {
+                visit(n + nx);
+            }
+            if k > 0 {
+                visit(n - nx * ny);
+            }
+            if k + 1 < nz {
+                visit(n + nx * ny);
+            }
+            if count > 0 {
+                filled.push((n, sum.map(|s| (s / count as f64) as f32)));
             }
         }
+        if filled.is_empty() {
+            // no known node at all (cannot happen below MAX_FOLDED_FRACTION)
+            return;
+        }
+        for &(n, v) in &filled {
+            vectors[n] = v;
+            known[n] = true;
+        }
+        pending.retain(|&n| !known[n]);
     }
-    if failed_nodes > 0 {
-        return Err(FusionError::NotInvertible {
-            failed_nodes,
-            worst_residual_mm,
-        });
-    }
-    Ok(vectors)
 }
 
 /// Catmull-Rom weights of the samples at −1, 0, 1, 2 for a position `t ∈ [0, 1)`.
@@ -162,12 +224,17 @@ fn catmull_rom(t: f64) -> [f64; 4] {
 
 /// The exact inverse on a lattice of every [`LATTICE_STRIDE`]-th node (one
 /// lattice node beyond each end, for the cubic), Catmull-Rom in between.
+/// Folded lattice nodes (at most [`MAX_FOLDED_FRACTION`]) are filled from
+/// their neighbours and returned.
+///
+/// # Errors
+/// [`FusionError::NotInvertible`] when more nodes fold; [`FusionError::Cancelled`].
 fn lattice_inverse(
     spect_to_cta: &Transform,
     node_to_world: &nalgebra::Matrix4<f64>,
     dims: [usize; 3],
     cancel: &CancelFlag,
-) -> Result<Vec<[f32; 3]>, FusionError> {
+) -> Result<(Vec<[f32; 3]>, Folds), FusionError> {
     let s = LATTICE_STRIDE;
     // lattice m = −1 ..= ⌊(n − 1)/s⌋ + 2 at node index m·s: every node's four
     // Catmull-Rom samples exist
@@ -175,13 +242,20 @@ fn lattice_inverse(
     let lattice_to_world = node_to_world
         * nalgebra::Matrix4::new_nonuniform_scaling(&Vector3::new(s as f64, s as f64, s as f64));
     let inverse = |x: &Point3<f64>| spect_to_cta.apply_inverse(x);
-    let lattice = solve_nodes(
+    let (mut lattice, folds) = solve_nodes(
         &lattice_to_world,
         lattice_dims,
         [-1, -1, -1],
         &inverse,
         cancel,
     )?;
+    if folds.nodes.len() as f64 > MAX_FOLDED_FRACTION * lattice.len() as f64 {
+        return Err(FusionError::NotInvertible {
+            failed_nodes: folds.nodes.len(),
+            worst_residual_mm: folds.worst_residual_mm,
+        });
+    }
+    fill_folded(&mut lattice, lattice_dims, &folds.nodes);
     let [lx, ly, _] = lattice_dims;
     let at = |m: [usize; 3]| {
         let v = lattice[m[0] + lx * (m[1] + ly * m[2])];
@@ -229,7 +303,7 @@ fn lattice_inverse(
     for s in slices {
         vectors.extend(s.ok_or(FusionError::Cancelled)?);
     }
-    Ok(vectors)
+    Ok((vectors, folds))
 }
 
 impl DisplacementGrid {
@@ -273,8 +347,10 @@ impl DisplacementGrid {
     /// Parallel over node slices; polls `cancel` once per slice.
     ///
     /// # Errors
-    /// [`FusionError::NotInvertible`] when the inverse fails at some node (the
-    /// field folds there: use a more regularised method or parameters),
+    /// [`FusionError::NotInvertible`] when the matrix is singular or the
+    /// inverse fails at more than [`MAX_FOLDED_FRACTION`] of the lattice nodes
+    /// (the field folds there: use a more regularised method or parameters);
+    /// fewer folds are filled in and counted in [`InverseConsistency`],
     /// [`FusionError::Cancelled`], or the spacing error of `grid_for`.
     pub fn from_transform(
         spect_to_cta: &Transform,
@@ -292,7 +368,8 @@ impl DisplacementGrid {
             })?),
             None => None,
         };
-        let vectors = match &linear_inverse {
+        let (vectors, folds) = match &linear_inverse {
+            // a matrix inverse cannot fail: no folds
             Some(m) => {
                 let inverse = |x: &Point3<f64>| Ok(m.transform_point(x));
                 solve_nodes(&node_to_world, [nx, ny, nz], [0, 0, 0], &inverse, cancel)?
@@ -308,7 +385,9 @@ impl DisplacementGrid {
         } else {
             LATTICE_STRIDE
         };
-        let consistency = grid.inverse_consistency_strided(spect_to_cta, stride, cancel)?;
+        let mut consistency = grid.inverse_consistency_strided(spect_to_cta, stride, cancel)?;
+        consistency.folded_nodes = folds.nodes.len();
+        consistency.folded_residual_max_mm = folds.worst_residual_mm;
         Ok((grid, consistency))
     }
 
@@ -411,6 +490,8 @@ impl DisplacementGrid {
             cell_centres_mean_mm: total[3] / centres as f64,
             nodes,
             cell_centres: centres,
+            folded_nodes: 0,
+            folded_residual_max_mm: 0.0,
         })
     }
 
@@ -490,6 +571,89 @@ mod tests {
 
     fn cta() -> Geometry {
         Geometry::axis_aligned([50, 40, 30], [0.8, 0.8, 1.0], [-5.0, -8.0, 0.0]).unwrap()
+    }
+
+    /// `T(p) = p + a·exp(−r²/(2w²))·(p − c)/r`: pushes every point outward
+    /// and, with `a/w` below ~1.3, monotonically, so no point within `a` of
+    /// `c` has a preimage: the inverse must fail exactly there.
+    #[derive(Debug)]
+    struct PushOut {
+        centre: Point3<f64>,
+        amplitude: f64,
+        width: f64,
+    }
+    impl DisplacementField for PushOut {
+        fn displacement(&self, p: &Point3<f64>) -> Vector3<f64> {
+            let d = p - self.centre;
+            let r = d.norm();
+            let direction = if r > 1e-12 { d / r } else { Vector3::x() };
+            direction * self.amplitude * (-r * r / (2.0 * self.width * self.width)).exp()
+        }
+        fn describe(&self) -> serde_json::Value {
+            serde_json::json!({"kind": "push-out"})
+        }
+    }
+
+    /// Regression test for CluReg fusions refused with 422 over a handful of
+    /// folded nodes: isolated folds are filled and counted, not fatal.
+    #[test]
+    fn a_few_folded_nodes_are_filled_and_counted() {
+        let grid = DisplacementGrid::grid_for(&cta(), 2.0).unwrap();
+        // a node of the exact-inversion lattice (every 3rd node)
+        let centre = grid.index_to_point(&Point3::new(6.0, 6.0, 6.0));
+        let t = Transform::displacement(Arc::new(PushOut {
+            centre,
+            amplitude: 5.0,
+            width: 4.0,
+        }));
+        let (field, ic) =
+            DisplacementGrid::from_transform(&t, &cta(), 2.0, &CancelFlag::new()).unwrap();
+        assert!((1..=4).contains(&ic.folded_nodes), "{ic:?}");
+        assert!(ic.folded_residual_max_mm > 1.0, "{ic:?}");
+        assert!(field
+            .cta_to_spect_mm
+            .iter()
+            .all(|v| v.iter().all(|c| c.is_finite())));
+        // far from the fold the map is inverted as well as ever
+        let far = Point3::new(30.0, 20.0, 25.0);
+        assert!((t.apply(&field.cta_to_spect(&far)) - far).norm() < 0.05);
+    }
+
+    #[test]
+    fn a_map_that_folds_widely_is_refused() {
+        let t = Transform::displacement(Arc::new(PushOut {
+            centre: Point3::new(15.0, 8.0, 14.0),
+            amplitude: 100.0,
+            width: 80.0,
+        }));
+        match DisplacementGrid::from_transform(&t, &cta(), 2.0, &CancelFlag::new()) {
+            Err(FusionError::NotInvertible { failed_nodes, .. }) => assert!(failed_nodes > 10),
+            other => panic!("expected NotInvertible, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn filled_nodes_are_means_of_known_neighbours() {
+        let dims = [5, 4, 3];
+        let value = |n: usize| {
+            let (i, j, k) = (n % 5, (n / 5) % 4, n / 20);
+            [i as f32, 2.0 * j as f32, -(k as f32)]
+        };
+        let mut vectors: Vec<[f32; 3]> = (0..60).map(value).collect();
+        // an interior node, then two neighbours on an edge
+        let folded = [1 + 5 * (1 + 4), 0, 1];
+        for &n in &folded {
+            vectors[n] = [f32::NAN; 3];
+        }
+        fill_folded(&mut vectors, dims, &folded);
+        // all six neighbours known: the mean of a linear field is exact
+        assert_eq!(vectors[folded[0]], value(folded[0]));
+        for (n, v) in vectors.iter().enumerate() {
+            assert!(v.iter().all(|c| c.is_finite()), "node {n}");
+            if !folded.contains(&n) {
+                assert_eq!(*v, value(n));
+            }
+        }
     }
 
     #[test]

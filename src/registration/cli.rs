@@ -19,7 +19,7 @@ pub struct RegisterArgs {
     /// Target (fixed, CTA) points, same formats.
     #[arg(long)]
     pub target: PathBuf,
-    /// Method: icp, sicp, cpd-rigid, cpd-affine.
+    /// Method: icp, sicp, cpd-rigid, cpd-affine, clureg, ffd, bcpd++.
     #[arg(long)]
     pub method: String,
     /// Method parameters as a JSON object (unknown keys are rejected), or

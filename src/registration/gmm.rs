@@ -329,7 +329,7 @@ impl GaussianMixture<'_> {
                 .zip(&soa.a)
             {
                 let (dx, dy, dz) = (x.x - cx, x.y - cy, x.z - cz);
-                *k = a * exp_nonpositive(-(dx * dx + dy * dy + dz * dz) * g);
+                *k = a * exp_nonpositive_fused(-(dx * dx + dy * dy + dz * dz) * g);
             }
             let kernel_sum = lane_sum(&row);
             let copies = multiplicity.map_or(1.0, |c| c[i]);
@@ -479,12 +479,13 @@ impl GaussianMixture<'_> {
                 let mut hits: Vec<(usize, f64)> = Vec::new();
                 for (i, x) in block.iter().enumerate() {
                     hits.clear();
-                    let mut nearest2 = f64::INFINITY;
-                    for &j in cache.candidates(offset + i) {
-                        let d2 = (x - self.centres[j as usize]).norm_squared();
-                        nearest2 = nearest2.min(d2);
-                        hits.push((j as usize, d2));
-                    }
+                    let candidates = cache.lists.candidates(offset + i);
+                    // two cheap passes (nearest, then those within the radius)
+                    // beat collecting every candidate: most lie outside
+                    let nearest2 = candidates
+                        .iter()
+                        .map(|&j| (x - self.centres[j as usize]).norm_squared())
+                        .fold(f64::INFINITY, f64::min);
                     // the uncached rule's radius: relative to the nearest
                     // component when none lies within √2·σ
                     let radius2 = if nearest2 > 2.0 * self.sigma2 {
@@ -495,9 +496,14 @@ impl GaussianMixture<'_> {
                     // every component within the radius now was within
                     // radius + moved of its anchor, so it is in the list
                     // (and so is the nearest one) while that is ≤ reach
-                    let complete = radius2.sqrt() + moved <= cache.reach;
+                    let complete = radius2.sqrt() + moved <= cache.lists.reach;
                     if complete {
-                        hits.retain(|h| h.1 <= radius2);
+                        for &j in candidates {
+                            let d2 = (x - self.centres[j as usize]).norm_squared();
+                            if d2 <= radius2 {
+                                hits.push((j as usize, d2));
+                            }
+                        }
                     } else {
                         // isolated target: the uncached rule, on a tree of
                         // the current centres (built once, only if needed)
@@ -511,7 +517,6 @@ impl GaussianMixture<'_> {
                             })
                             .as_ref()
                             .map_err(Clone::clone)?;
-                        hits.clear();
                         let d2 = tree.nearest(x).distance_squared;
                         tree.for_each_within_radius(x, (d2 + cutoff2).sqrt(), |n| {
                             hits.push((n.index, n.distance_squared));
@@ -533,11 +538,8 @@ impl GaussianMixture<'_> {
 /// `r` has not shrunk below half of `reach` (stale lists cost time).
 #[derive(Debug, Clone, Default)]
 pub struct PairCache {
-    anchor: Vec<Point3<f64>>,
+    lists: CandidateLists,
     epsilon: f64,
-    reach: f64,
-    starts: Vec<usize>,
-    neighbours: Vec<u32>,
     /// How many times the lists were (re)built.
     pub rebuilds: usize,
 }
@@ -555,11 +557,53 @@ impl PairCache {
         epsilon: f64,
         radius: f64,
     ) -> Option<f64> {
-        if self.anchor.len() != centres.len()
-            || self.starts.len() != targets + 1
-            || self.epsilon != epsilon
-            || radius < 0.5 * self.reach
-        {
+        if self.epsilon != epsilon || radius < 0.5 * self.lists.reach {
+            return None;
+        }
+        self.lists.covers(centres, targets, radius)
+    }
+
+    fn rebuild(
+        &mut self,
+        centres: &[Point3<f64>],
+        targets: &[Point3<f64>],
+        epsilon: f64,
+        radius: f64,
+        cancel: &CancelFlag,
+    ) -> Result<(), RegistrationError> {
+        self.lists
+            .rebuild(centres, targets, radius * (1.0 + PAIR_CACHE_SKIN), cancel)?;
+        self.epsilon = epsilon;
+        self.rebuilds += 1;
+        Ok(())
+    }
+}
+
+/// Per target, the components within `reach` of it at the last build (a
+/// Verlet list, grouped by target). Pairs within a radius `r` of the current
+/// components are all listed while `r + (largest component move since the
+/// build) ≤ reach`; CPD's and BCPD's truncated E-steps reuse one build over
+/// the many final iterations in which the components barely move.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct CandidateLists {
+    anchor: Vec<Point3<f64>>,
+    /// The radius the lists were built with.
+    pub(crate) reach: f64,
+    starts: Vec<usize>,
+    neighbours: Vec<u32>,
+}
+
+impl CandidateLists {
+    /// The largest component move since the build when the lists (built for
+    /// `targets` targets and these components) still hold every pair within
+    /// `radius`; `None` when they must be rebuilt.
+    pub(crate) fn covers(
+        &self,
+        centres: &[Point3<f64>],
+        targets: usize,
+        radius: f64,
+    ) -> Option<f64> {
+        if self.anchor.len() != centres.len() || self.starts.len() != targets + 1 {
             return None;
         }
         let moved = self
@@ -572,17 +616,20 @@ impl PairCache {
         (radius + moved <= self.reach).then_some(moved)
     }
 
-    fn rebuild(
+    /// Lists every component within `reach` of each target.
+    ///
+    /// # Errors
+    /// [`RegistrationError::Cancelled`] when `cancel` is raised;
+    /// [`RegistrationError::Numerical`] when no k-d tree can be built.
+    pub(crate) fn rebuild(
         &mut self,
         centres: &[Point3<f64>],
         targets: &[Point3<f64>],
-        epsilon: f64,
-        radius: f64,
+        reach: f64,
         cancel: &CancelFlag,
     ) -> Result<(), RegistrationError> {
         let tree = KdTree::new(centres)
             .map_err(|e| RegistrationError::Numerical(format!("k-d tree over components: {e}")))?;
-        let reach = radius * (1.0 + PAIR_CACHE_SKIN);
         let lists: Vec<Result<Vec<Vec<u32>>, RegistrationError>> = targets
             .par_chunks(TARGETS_PER_BLOCK)
             .map(|block| {
@@ -593,6 +640,7 @@ impl PairCache {
                     .iter()
                     .map(|x| {
                         let mut list = Vec::new();
+                        // u32 indices: far more components than any cloud here
                         tree.for_each_within_radius(x, reach, |n| list.push(n.index as u32));
                         list
                     })
@@ -609,13 +657,12 @@ impl PairCache {
             }
         }
         self.anchor = centres.to_vec();
-        self.epsilon = epsilon;
         self.reach = reach;
-        self.rebuilds += 1;
         Ok(())
     }
 
-    fn candidates(&self, target: usize) -> &[u32] {
+    /// The components listed for `target`.
+    pub(crate) fn candidates(&self, target: usize) -> &[u32] {
         &self.neighbours[self.starts[target]..self.starts[target + 1]]
     }
 }
@@ -703,6 +750,48 @@ fn lane_sum(values: &[f64]) -> f64 {
 /// [−708, 0]; exactly 0 below −708 (where eˣ < 3e-308).
 #[inline(always)]
 pub fn exp_nonpositive(x: f64) -> f64 {
+    exp_nonpositive_taylor::<12, false>(x)
+}
+
+/// [`exp_nonpositive`] with the polynomial in fused multiply-adds, for loops
+/// inside [`wide_vector_dispatch`] copies (one `vfmadd` per term there;
+/// elsewhere each term is a correctly rounded libm `fma` call, slow but
+/// giving the same bits, so results do not depend on the CPU).
+#[inline(always)]
+pub(crate) fn exp_nonpositive_fused(x: f64) -> f64 {
+    exp_nonpositive_taylor::<12, true>(x)
+}
+
+/// `eˣ` for `x ≤ 0` to a relative error < 3e-10 (degree-8 polynomial, four
+/// fewer multiply-adds than [`exp_nonpositive`], fused as in
+/// [`exp_nonpositive_fused`]): for the Nyström kernel blocks, whose
+/// approximation error is orders of magnitude larger.
+#[inline(always)]
+pub(crate) fn exp_nonpositive_kernel(x: f64) -> f64 {
+    exp_nonpositive_taylor::<8, true>(x)
+}
+
+/// `1/k!` for k = 0..=12.
+const INV_FACTORIAL: [f64; 13] = [
+    1.0,
+    1.0,
+    0.5,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+    1.0 / 5_040.0,
+    1.0 / 40_320.0,
+    1.0 / 362_880.0,
+    1.0 / 3_628_800.0,
+    1.0 / 39_916_800.0,
+    1.0 / 479_001_600.0,
+];
+
+/// Cody–Waite reduction by ln 2, then the degree-`DEGREE` Taylor polynomial
+/// of eʳ on |r| ≤ ln2/2 (relative error ≈ (ln2/2)^(DEGREE+1)/(DEGREE+1)!).
+#[inline(always)]
+fn exp_nonpositive_taylor<const DEGREE: usize, const FUSED: bool>(x: f64) -> f64 {
     const LOG2E: f64 = std::f64::consts::LOG2_E;
     const LN2_HI: f64 = 6.931_471_803_691_238e-1;
     const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
@@ -712,19 +801,16 @@ pub fn exp_nonpositive(x: f64) -> f64 {
     let shifted = clamped * LOG2E + SHIFTER;
     let n = shifted - SHIFTER;
     let r = (clamped - n * LN2_HI) - n * LN2_LO;
-    let mut p = 1.0 / 479_001_600.0;
-    p = p * r + 1.0 / 39_916_800.0;
-    p = p * r + 1.0 / 3_628_800.0;
-    p = p * r + 1.0 / 362_880.0;
-    p = p * r + 1.0 / 40_320.0;
-    p = p * r + 1.0 / 5_040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
+    let mut p = INV_FACTORIAL[DEGREE];
+    let mut k = DEGREE;
+    while k > 0 {
+        k -= 1;
+        p = if FUSED {
+            p.mul_add(r, INV_FACTORIAL[k])
+        } else {
+            p * r + INV_FACTORIAL[k]
+        };
+    }
     // 2ⁿ from the integer in `shifted`'s low bits (the shifter's bits fall off)
     let two_n = f64::from_bits(shifted.to_bits().wrapping_add(1023) << 52);
     let value = p * two_n;
@@ -732,6 +818,113 @@ pub fn exp_nonpositive(x: f64) -> f64 {
         0.0
     } else {
         value
+    }
+}
+
+/// `Σ aᵢ bᵢ` in eight interleaved partial sums (vectorisable, deterministic).
+#[inline(always)]
+pub(crate) fn lane_dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut lanes = [0.0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (xa, xb) in ca.zip(cb) {
+        for ((lane, x), y) in lanes.iter_mut().zip(xa).zip(xb) {
+            *lane += x * y;
+        }
+    }
+    lanes.iter().sum::<f64>() + tail
+}
+
+/// Rows per parallel task of [`gaussian_kernel_matrix`].
+const KERNEL_ROWS_PER_TASK: usize = 64;
+
+/// The Gaussian kernel matrix `k_ij = exp(−|p_i − c_j|² · inv_two_sigma2)`,
+/// row-major (`points.len()` rows of `centres.len()` values), rows computed
+/// in parallel with a vectorised inner loop (AVX2+FMA when the CPU has them).
+/// Nyström products are GEMV-sized, so filling this matrix is their cost.
+pub(crate) fn gaussian_kernel_matrix(
+    points: &[Point3<f64>],
+    centres: &[Point3<f64>],
+    inv_two_sigma2: f64,
+) -> Vec<f64> {
+    let mut out = Vec::new();
+    gaussian_kernel_matrix_into(&mut out, points, centres, inv_two_sigma2);
+    out
+}
+
+/// [`gaussian_kernel_matrix`] written into `out` (resized), so a loop can
+/// reuse one allocation instead of faulting in fresh pages every iteration.
+pub(crate) fn gaussian_kernel_matrix_into(
+    out: &mut Vec<f64>,
+    points: &[Point3<f64>],
+    centres: &[Point3<f64>],
+    inv_two_sigma2: f64,
+) {
+    let j = centres.len();
+    let cx: Vec<f64> = centres.iter().map(|c| c.x).collect();
+    let cy: Vec<f64> = centres.iter().map(|c| c.y).collect();
+    let cz: Vec<f64> = centres.iter().map(|c| c.z).collect();
+    // every entry is overwritten below
+    out.resize(points.len() * j, 0.0);
+    if j == 0 {
+        return;
+    }
+    out.par_chunks_mut(KERNEL_ROWS_PER_TASK * j)
+        .zip(points.par_chunks(KERNEL_ROWS_PER_TASK))
+        .for_each(|(rows, pts)| kernel_rows(rows, pts, [&cx, &cy, &cz], inv_two_sigma2));
+}
+
+/// Defines `fn NAME(args)` that calls the `#[inline(always)]` function
+/// `PORTABLE(args)` from a copy compiled for AVX2+FMA when the CPU has them,
+/// so its loops are vectorised four doubles wide (the crate itself targets
+/// baseline x86-64, SSE2 only); elsewhere it calls `PORTABLE` directly.
+macro_rules! wide_vector_dispatch {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident => $portable:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)?) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn wide($($arg: $ty),*) $(-> $ret)? {
+                    $portable($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the CPU supports the features `wide` is compiled for.
+                    return unsafe { wide($($arg),*) };
+                }
+            }
+            $portable($($arg),*)
+        }
+    };
+}
+pub(crate) use wide_vector_dispatch;
+
+wide_vector_dispatch!(
+    fn kernel_rows => kernel_rows_portable(rows: &mut [f64], points: &[Point3<f64>], c: [&[f64]; 3], g: f64)
+);
+
+/// The rows of [`gaussian_kernel_matrix`] for `points`, against centres given
+/// by coordinate (`c = [x, y, z]`), into `rows`.
+#[inline(always)]
+pub(crate) fn kernel_rows_portable(
+    rows: &mut [f64],
+    points: &[Point3<f64>],
+    c: [&[f64]; 3],
+    g: f64,
+) {
+    let [cx, cy, cz] = c;
+    for (row, p) in rows.chunks_exact_mut(cx.len()).zip(points) {
+        for (((k, &x), &y), &z) in row.iter_mut().zip(cx).zip(cy).zip(cz) {
+            let (dx, dy, dz) = (p.x - x, p.y - y, p.z - z);
+            *k = exp_nonpositive_kernel(-(dx * dx + dy * dy + dz * dz) * g);
+        }
     }
 }
 
@@ -801,12 +994,45 @@ mod tests {
         let mut worst = 0.0f64;
         for i in 0..=200_000 {
             let x = -708.0 * i as f64 / 200_000.0;
-            let rel = (exp_nonpositive(x) - x.exp()).abs() / x.exp();
-            worst = worst.max(rel);
+            for value in [exp_nonpositive(x), exp_nonpositive_fused(x)] {
+                worst = worst.max((value - x.exp()).abs() / x.exp());
+            }
         }
         assert!(worst < 1e-15, "worst relative error {worst}");
+        assert_eq!(exp_nonpositive_fused(-800.0), 0.0);
         assert_eq!(exp_nonpositive(-800.0), 0.0);
         assert_eq!(exp_nonpositive(0.0), 1.0);
+    }
+
+    #[test]
+    fn kernel_exp_matches_libm_to_its_stated_error() {
+        let mut worst = 0.0f64;
+        for i in 0..=200_000 {
+            let x = -708.0 * i as f64 / 200_000.0;
+            let rel = (exp_nonpositive_kernel(x) - x.exp()).abs() / x.exp();
+            worst = worst.max(rel);
+        }
+        assert!(worst < 3e-10, "worst relative error {worst}");
+        assert_eq!(exp_nonpositive_kernel(-800.0), 0.0);
+        assert_eq!(exp_nonpositive_kernel(0.0), 1.0);
+    }
+
+    #[test]
+    fn kernel_matrix_equals_the_pairwise_formula() {
+        let points = random_cloud(150, 8, 2.0);
+        let centres = random_cloud(37, 9, 2.0);
+        let g = 0.3;
+        let k = gaussian_kernel_matrix(&points, &centres, g);
+        assert_eq!(k.len(), 150 * 37);
+        for (i, p) in points.iter().enumerate() {
+            for (j, c) in centres.iter().enumerate() {
+                let want = (-(p - c).norm_squared() * g).exp();
+                assert!((k[i * 37 + j] - want).abs() <= 3e-10 * want, "{i} {j}");
+            }
+        }
+        let a: Vec<f64> = (0..37).map(|i| i as f64 * 0.1 - 1.0).collect();
+        let dot: f64 = a.iter().zip(&k[..37]).map(|(x, y)| x * y).sum();
+        assert!((lane_dot(&a, &k[..37]) - dot).abs() < 1e-12);
     }
 
     #[test]

@@ -15,8 +15,10 @@
 //! cap, which is what makes BCPD++'s local phase cheap).
 
 use crate::cancel::CancelFlag;
-use crate::pointcloud::KdTree;
-use crate::registration::gmm::{exp_nonpositive, EStepMode, GaussianMixture};
+use crate::registration::gmm::{
+    exp_nonpositive, gaussian_kernel_matrix, gaussian_kernel_matrix_into, kernel_rows_portable,
+    lane_dot, wide_vector_dispatch, CandidateLists, EStepMode, GaussianMixture,
+};
 use crate::registration::RegistrationError;
 use nalgebra::{DMatrix, DVector, Point3, Vector3};
 use rand::seq::index::sample;
@@ -34,16 +36,29 @@ pub(crate) struct Matching {
     pub(crate) inlier: Vec<f64>,
 }
 
+/// The Nyström source kernel block `K_YZ` (row-major), kept between
+/// iterations so its megabytes are allocated once.
+#[derive(Debug, Default)]
+pub(crate) struct NystromBuffers {
+    kyz: Vec<f64>,
+}
+
 /// How the kernel products are evaluated this iteration.
 pub(crate) enum Products<'a, R: Rng> {
     /// Every pair.
     Exact,
-    /// Nyström with this many landmarks, drawn with `rng`.
-    Nystrom { samples: usize, rng: &'a mut R },
-    /// Pairs within `radius`; `target_index` is built once over X.
+    /// Nyström with this many landmarks, drawn with `rng`; `buffers` hold
+    /// the kernel blocks from one iteration to the next.
+    Nystrom {
+        samples: usize,
+        rng: &'a mut R,
+        buffers: &'a mut NystromBuffers,
+    },
+    /// Pairs within `radius`, taken from the candidate lists in `pairs`
+    /// (rebuilt from a k-d tree over ŷ only when ŷ has moved too far).
     Local {
         radius: f64,
-        target_index: &'a KdTree,
+        pairs: &'a mut LocalPairs,
     },
 }
 
@@ -52,21 +67,18 @@ fn gauss(d2: f64, inv_two_sigma2: f64) -> f64 {
     exp_nonpositive(-d2 * inv_two_sigma2)
 }
 
-/// `q_n` and `f_n` from the per-target kernel sums.
-fn normalisers(sums: &[f64], c: f64) -> (Vec<f64>, Vec<f64>) {
-    sums.iter()
-        .map(|&s| {
-            // a target point with no source mass nearby (possible with the
-            // truncated kernel, or a negative Nyström estimate) is unexplained
-            let s = s.max(0.0);
-            let denom = s + c;
-            if denom > 0.0 && denom.is_finite() {
-                (1.0 / denom, s / denom)
-            } else {
-                (0.0, 0.0)
-            }
-        })
-        .unzip()
+/// `q_n` and `f_n` from one target's kernel sum.
+#[inline(always)]
+fn normaliser(sum: f64, c: f64) -> (f64, f64) {
+    // a target point with no source mass nearby (possible with the truncated
+    // kernel, or a negative Nyström estimate) is unexplained
+    let s = sum.max(0.0);
+    let denom = s + c;
+    if denom > 0.0 && denom.is_finite() {
+        (1.0 / denom, s / denom)
+    } else {
+        (0.0, 0.0)
+    }
 }
 
 /// Computes the matching statistics for the moved source `y` (ŷ) against `x`.
@@ -99,110 +111,308 @@ pub(crate) fn match_points<R: Rng>(
                 inlier: r.pt1,
             })
         }
-        Products::Local {
-            radius,
-            target_index,
-        } => {
-            let source_index = KdTree::new(y)
-                .map_err(|e| RegistrationError::Numerical(format!("k-d tree over ŷ: {e}")))?;
-            let sums: Vec<f64> = x
-                .par_iter()
-                .map(|xn| {
-                    let mut s = 0.0;
-                    source_index.for_each_within_radius(xn, radius, |hit| {
-                        s += b[hit.index] * gauss(hit.distance_squared, inv)
-                    });
-                    s
-                })
-                .collect();
-            let (q, inlier) = normalisers(&sums, c);
-            let (nu, px) = y
-                .par_iter()
-                .zip(b)
-                .map(|(ym, bm)| {
-                    let (mut w, mut s) = (0.0, Vector3::zeros());
-                    target_index.for_each_within_radius(ym, radius, |hit| {
-                        let k = gauss(hit.distance_squared, inv) * q[hit.index];
-                        w += k;
-                        s += x[hit.index].coords * k;
-                    });
-                    (bm * w, s * *bm)
-                })
-                .unzip();
-            Ok(Matching { nu, px, inlier })
+        Products::Local { radius, pairs } => {
+            pairs.refresh(x, y, radius, cancel)?;
+            Ok(local(x, y, b, inv, c, radius, pairs))
         }
-        Products::Nystrom { samples, rng } => Ok(nystrom(x, y, b, inv, c, samples, rng)),
+        Products::Nystrom {
+            samples,
+            rng,
+            buffers,
+        } => {
+            let z = nystrom_landmarks(x, y, samples, rng);
+            Ok(nystrom(x, y, &z, b, inv, c, buffers))
+        }
     }
 }
 
-/// `K_AB ≈ K_AZ K_ZZ⁻¹ K_ZB` with `Z` drawn from X ∪ Y.
-fn nystrom<R: Rng>(
+/// Extra reach of the candidate lists, as a fraction of the ball radius.
+const LOCAL_SKIN: f64 = 0.3;
+
+/// Candidate pairs of the truncated products (the shared Verlet list): in
+/// BCPD's final iterations ŷ hardly moves and the radius is capped, so one
+/// search serves them all.
+#[derive(Debug, Default)]
+pub(crate) struct LocalPairs {
+    lists: CandidateLists,
+    /// How many times the lists were built (diagnostics and tests).
+    pub(crate) builds: usize,
+}
+
+impl LocalPairs {
+    fn refresh(
+        &mut self,
+        x: &[Point3<f64>],
+        y: &[Point3<f64>],
+        radius: f64,
+        cancel: &CancelFlag,
+    ) -> Result<(), RegistrationError> {
+        if self.lists.covers(y, x.len(), radius).is_none() {
+            self.lists
+                .rebuild(y, x, radius * (1.0 + LOCAL_SKIN), cancel)?;
+            self.builds += 1;
+        }
+        Ok(())
+    }
+}
+
+/// The truncated products: per target, its pairs within `radius` give `q_n`
+/// and are then scattered into per-task source sums (no pair is searched for
+/// twice, nor stored beyond one target's row).
+fn local(
     x: &[Point3<f64>],
     y: &[Point3<f64>],
     b: &[f64],
     inv: f64,
     c: f64,
-    samples: usize,
-    rng: &mut R,
+    radius: f64,
+    pairs: &LocalPairs,
 ) -> Matching {
-    let (n, m) = (x.len(), y.len());
-    let j = samples.min(n + m);
-    let z: Vec<Point3<f64>> = sample(rng, n + m, j)
-        .into_iter()
-        .map(|k| if k < m { y[k] } else { x[k - m] })
-        .collect();
-    let kzz = DMatrix::from_fn(j, j, |a, bb| gauss((z[a] - z[bb]).norm_squared(), inv));
-    let chol = regularised_cholesky(kzz);
-    let kernel_rows = |pts: &[Point3<f64>]| -> Vec<Vec<f64>> {
-        pts.par_iter()
-            .map(|p| {
-                z.iter()
-                    .map(|zp| gauss((p - zp).norm_squared(), inv))
-                    .collect()
-            })
-            .collect()
-    };
-    let kyz = kernel_rows(y);
-    let kxz = kernel_rows(x);
-    // Kᵀb: e = K_ZY b, then sums_n = K_XZ K_ZZ⁻¹ e
-    let mut e = DVector::zeros(j);
-    for (row, bm) in kyz.iter().zip(b) {
-        for (ep, k) in e.iter_mut().zip(row) {
-            *ep += k * bm;
-        }
-    }
-    let a = chol.solve(&e);
-    let sums: Vec<f64> = kxz
-        .par_iter()
-        .map(|row| row.iter().zip(a.iter()).map(|(k, ap)| k * ap).sum())
-        .collect();
-    let (q, inlier) = normalisers(&sums, c);
-    // K[q, q∘x]: g = K_ZX [q, q∘x], then K_YZ K_ZZ⁻¹ g
-    let mut g = DMatrix::zeros(j, 4);
-    for ((row, qn), xn) in kxz.iter().zip(&q).zip(x) {
-        for (p, k) in row.iter().enumerate() {
-            let w = k * qn;
-            g[(p, 0)] += w;
-            g[(p, 1)] += w * xn.x;
-            g[(p, 2)] += w * xn.y;
-            g[(p, 3)] += w * xn.z;
-        }
-    }
-    let h = chol.solve(&g);
-    let (nu, px) = kyz
-        .par_iter()
-        .zip(b)
-        .map(|(row, bm)| {
-            let mut acc = [0.0; 4];
-            for (p, k) in row.iter().enumerate() {
-                for (col, a) in acc.iter_mut().enumerate() {
-                    *a += k * h[(p, col)];
+    let m = y.len();
+    let r2 = radius * radius;
+    // at most LOCAL_TASKS tasks, each holding 4·M partial sums; the split
+    // depends on N only, so the order of the sums does not depend on threads
+    let per_task = x.len().div_ceil(LOCAL_TASKS).max(ROWS_PER_TASK);
+    // per task: its targets' f_n, then its share of ν and PX
+    type TaskSums = (Vec<f64>, Vec<f64>, Vec<Vector3<f64>>);
+    let parts: Vec<TaskSums> = x
+        .par_chunks(per_task)
+        .enumerate()
+        .map(|(task, block)| {
+            let first = task * per_task;
+            let mut inlier = Vec::with_capacity(block.len());
+            let mut nu = vec![0.0; m];
+            let mut px = vec![Vector3::zeros(); m];
+            let mut hits: Vec<(usize, f64)> = Vec::new();
+            for (offset, xn) in block.iter().enumerate() {
+                let n = first + offset;
+                hits.clear();
+                for &source in pairs.lists.candidates(n) {
+                    let index = source as usize;
+                    let d2 = (xn - y[index]).norm_squared();
+                    if d2 <= r2 {
+                        hits.push((index, b[index] * gauss(d2, inv)));
+                    }
+                }
+                let (q, fraction) = normaliser(hits.iter().map(|h| h.1).sum(), c);
+                inlier.push(fraction);
+                for &(index, k) in &hits {
+                    let p = k * q;
+                    nu[index] += p;
+                    px[index] += xn.coords * p;
                 }
             }
-            (bm * acc[0], Vector3::new(acc[1], acc[2], acc[3]) * *bm)
+            (inlier, nu, px)
         })
+        .collect();
+    let mut matching = Matching {
+        nu: vec![0.0; m],
+        px: vec![Vector3::zeros(); m],
+        inlier: Vec::with_capacity(x.len()),
+    };
+    for (inlier, nu, px) in parts {
+        matching.inlier.extend(inlier);
+        for (total, part) in matching.nu.iter_mut().zip(nu) {
+            *total += part;
+        }
+        for (total, part) in matching.px.iter_mut().zip(px) {
+            *total += part;
+        }
+    }
+    matching
+}
+
+/// Most parallel tasks of the truncated products (each holds 4·M sums).
+const LOCAL_TASKS: usize = 16;
+
+/// Rows per parallel task in the Nyström reductions; fixed so that the order
+/// of the floating-point sums, hence the result, does not depend on threads.
+const ROWS_PER_TASK: usize = 256;
+
+/// `Σ_i w_i · row_i` over the row-major `rows` (each `len` long), for each of
+/// the weight columns in `weights` (one value per row each): `len × cols`
+/// column sums, reduced in fixed-size chunks then added in order.
+fn weighted_row_sums(rows: &[f64], len: usize, weights: &[&[f64]]) -> Vec<Vec<f64>> {
+    let partials: Vec<Vec<Vec<f64>>> = rows
+        .par_chunks(ROWS_PER_TASK * len)
+        .enumerate()
+        .map(|(chunk, block)| {
+            let first = chunk * ROWS_PER_TASK;
+            let mut acc = vec![vec![0.0; len]; weights.len()];
+            accumulate_rows(block, len, weights, first, &mut acc);
+            acc
+        })
+        .collect();
+    let mut total = vec![vec![0.0; len]; weights.len()];
+    for part in partials {
+        for (t, p) in total.iter_mut().zip(part) {
+            for (s, v) in t.iter_mut().zip(p) {
+                *s += v;
+            }
+        }
+    }
+    total
+}
+
+wide_vector_dispatch!(
+    fn accumulate_rows => accumulate_rows_portable(
+        block: &[f64],
+        len: usize,
+        weights: &[&[f64]],
+        first: usize,
+        acc: &mut [Vec<f64>],
+    )
+);
+
+#[inline(always)]
+fn accumulate_rows_portable(
+    block: &[f64],
+    len: usize,
+    weights: &[&[f64]],
+    first: usize,
+    acc: &mut [Vec<f64>],
+) {
+    for (r, row) in block.chunks_exact(len).enumerate() {
+        for (a, w) in acc.iter_mut().zip(weights) {
+            let wi = w[first + r];
+            for (s, k) in a.iter_mut().zip(row) {
+                *s += k * wi;
+            }
+        }
+    }
+}
+
+/// `row · column` for every row of the row-major `rows` and each column.
+fn row_dots<const COLUMNS: usize>(rows: &[f64], columns: [&[f64]; COLUMNS]) -> Vec<[f64; COLUMNS]> {
+    let len = columns[0].len();
+    let mut out = vec![[0.0; COLUMNS]; rows.len() / len];
+    out.par_chunks_mut(ROWS_PER_TASK)
+        .zip(rows.par_chunks(ROWS_PER_TASK * len))
+        .for_each(|(dots, block)| {
+            block_dots(block, &columns, dots.as_flattened_mut());
+        });
+    out
+}
+
+wide_vector_dispatch!(
+    fn block_dots => block_dots_portable(block: &[f64], columns: &[&[f64]], out: &mut [f64])
+);
+
+#[inline(always)]
+fn block_dots_portable(block: &[f64], columns: &[&[f64]], out: &mut [f64]) {
+    let len = columns[0].len();
+    for (row, dots) in block
+        .chunks_exact(len)
+        .zip(out.chunks_exact_mut(columns.len()))
+    {
+        for (d, col) in dots.iter_mut().zip(columns) {
+            *d = lane_dot(row, col);
+        }
+    }
+}
+
+/// The Nyström landmarks `Z`: `samples` points drawn from X ∪ Y.
+fn nystrom_landmarks<R: Rng>(
+    x: &[Point3<f64>],
+    y: &[Point3<f64>],
+    samples: usize,
+    rng: &mut R,
+) -> Vec<Point3<f64>> {
+    let (n, m) = (x.len(), y.len());
+    sample(rng, n + m, samples.min(n + m))
+        .into_iter()
+        .map(|k| if k < m { y[k] } else { x[k - m] })
+        .collect()
+}
+
+/// `K_AB ≈ K_AZ K_ZZ⁻¹ K_ZB` with the landmarks `z`.
+fn nystrom(
+    x: &[Point3<f64>],
+    y: &[Point3<f64>],
+    z: &[Point3<f64>],
+    b: &[f64],
+    inv: f64,
+    c: f64,
+    buffers: &mut NystromBuffers,
+) -> Matching {
+    let n = x.len();
+    let j = z.len();
+    let kzz = DMatrix::from_row_slice(j, j, &gaussian_kernel_matrix(z, z, inv));
+    let chol = regularised_cholesky(kzz);
+    // K_YZ is used twice (Kᵀb, then the source sums), so it is stored
+    gaussian_kernel_matrix_into(&mut buffers.kyz, y, z, inv);
+    let kyz = &buffers.kyz;
+    // Kᵀb: e = K_ZY b, a = K_ZZ⁻¹ e, sums_n = K_XZ a
+    let e = weighted_row_sums(kyz, j, &[b]).remove(0);
+    let a = chol.solve(&DVector::from_vec(e));
+    // The target side in one pass, its kernel rows never stored (they would
+    // be the largest block and make the step memory-bound): per target row,
+    // its sum, q_n and f_n, then its share of g = K_ZX [q, q∘x].
+    let zc: [Vec<f64>; 3] = std::array::from_fn(|d| z.iter().map(|p| p[d]).collect());
+    let parts: Vec<(Vec<f64>, [Vec<f64>; 4])> = x
+        .par_chunks(ROWS_PER_TASK)
+        .map(|block| {
+            let mut inlier = vec![0.0; block.len()];
+            let mut g: [Vec<f64>; 4] = std::array::from_fn(|_| vec![0.0; j]);
+            let zc = [zc[0].as_slice(), zc[1].as_slice(), zc[2].as_slice()];
+            target_rows(block, zc, inv, a.as_slice(), c, &mut inlier, &mut g);
+            (inlier, g)
+        })
+        .collect();
+    let mut inlier = Vec::with_capacity(n);
+    let mut g = DMatrix::zeros(j, 4);
+    for (part_inlier, part_g) in parts {
+        inlier.extend(part_inlier);
+        for (col, values) in part_g.iter().enumerate() {
+            for (p, v) in values.iter().enumerate() {
+                g[(p, col)] += v;
+            }
+        }
+    }
+    // then K_YZ K_ZZ⁻¹ g
+    let h = chol.solve(&g);
+    let column = |col: usize| &h.as_slice()[col * j..(col + 1) * j];
+    let (nu, px) = row_dots(kyz, [column(0), column(1), column(2), column(3)])
+        .into_iter()
+        .zip(b)
+        .map(|([w, sx, sy, sz], bm)| (bm * w, Vector3::new(sx, sy, sz) * *bm))
         .unzip();
     Matching { nu, px, inlier }
+}
+
+wide_vector_dispatch!(
+    fn target_rows => target_rows_portable(
+        block: &[Point3<f64>],
+        z: [&[f64]; 3],
+        inv: f64,
+        a: &[f64],
+        c: f64,
+        inlier: &mut [f64],
+        g: &mut [Vec<f64>; 4],
+    )
+);
+
+#[inline(always)]
+fn target_rows_portable(
+    block: &[Point3<f64>],
+    z: [&[f64]; 3],
+    inv: f64,
+    a: &[f64],
+    c: f64,
+    inlier: &mut [f64],
+    g: &mut [Vec<f64>; 4],
+) {
+    let mut row = vec![0.0; a.len()];
+    for (xn, f) in block.iter().zip(inlier) {
+        kernel_rows_portable(&mut row, std::slice::from_ref(xn), z, inv);
+        let (q, fraction) = normaliser(lane_dot(&row, a), c);
+        *f = fraction;
+        for (column, w) in g.iter_mut().zip([q, q * xn.x, q * xn.y, q * xn.z]) {
+            for (acc, k) in column.iter_mut().zip(&row) {
+                *acc += k * w;
+            }
+        }
+    }
 }
 
 /// Cholesky of a Gram matrix with a jitter grown until it succeeds (landmarks
@@ -312,7 +522,6 @@ mod tests {
     #[test]
     fn truncated_matching_converges_to_exact_for_a_wide_ball() {
         let (x, y, b) = clouds();
-        let index = KdTree::new(&x).unwrap();
         let s2: f64 = 0.01;
         let got = match_points::<ChaCha8Rng>(
             &x,
@@ -322,13 +531,55 @@ mod tests {
             1e-3,
             Products::Local {
                 radius: 7.0 * s2.sqrt(),
-                target_index: &index,
+                pairs: &mut LocalPairs::default(),
             },
             &CancelFlag::new(),
         )
         .unwrap();
         let want = brute_force(&x, &y, &b, s2, 1e-3);
         assert!(max_rel(&got, &want) < 1e-9, "{}", max_rel(&got, &want));
+    }
+
+    /// Regression guard for the Verlet lists: reused lists must give what
+    /// fresh ones give while ŷ drifts and the radius changes, and be rebuilt
+    /// exactly when the drift could hide a pair.
+    #[test]
+    fn reused_candidate_lists_equal_fresh_ones_over_a_drifting_source() {
+        let (x, y0, b) = clouds();
+        let mut cached = LocalPairs::default();
+        let cancel = CancelFlag::new();
+        // (shift of ŷ, radius): small drifts reuse, a large one or a wider ball rebuilds
+        let steps = [
+            (0.0, 0.3),
+            (0.01, 0.3),
+            (0.03, 0.28),
+            (0.2, 0.3),
+            (0.2, 0.45),
+        ];
+        let mut builds = Vec::new();
+        for (shift, radius) in steps {
+            let y: Vec<Point3<f64>> = y0
+                .iter()
+                .map(|p| p + Vector3::new(shift, -0.5 * shift, 0.0))
+                .collect();
+            let run = |pairs: &mut LocalPairs| {
+                match_points::<ChaCha8Rng>(
+                    &x,
+                    &y,
+                    &b,
+                    0.01,
+                    1e-3,
+                    Products::Local { radius, pairs },
+                    &cancel,
+                )
+                .unwrap()
+            };
+            let got = run(&mut cached);
+            let want = run(&mut LocalPairs::default());
+            assert!(max_rel(&got, &want) < 1e-12, "{}", max_rel(&got, &want));
+            builds.push(cached.builds);
+        }
+        assert_eq!(builds, vec![1, 1, 1, 2, 3]);
     }
 
     #[test]
@@ -345,6 +596,7 @@ mod tests {
             Products::Nystrom {
                 samples: 200,
                 rng: &mut rng,
+                buffers: &mut NystromBuffers::default(),
             },
             &CancelFlag::new(),
         )

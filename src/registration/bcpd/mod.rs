@@ -35,7 +35,7 @@ use crate::pointcloud::KdTree;
 use crate::registration::icp::{rms_residual, validate_inputs};
 use crate::registration::transform::affine_matrix;
 use crate::registration::{Diagnostics, Registrar, Registration, RegistrationError, Transform};
-use estep::{match_points, Products};
+use estep::{match_points, LocalPairs, NystromBuffers, Products};
 use nalgebra::{Matrix3, Point3, Vector3};
 use normalize::Normalization;
 use prior::Prior;
@@ -87,6 +87,25 @@ pub struct Bcpd {
     pub posterior_variance: bool,
     /// Seed of every random choice (downsampling, Nyström landmarks). Default 0.
     pub seed: u64,
+    /// How the clouds are brought to unit scale before the loop. Default
+    /// `separate` (Hirose's `-ue`).
+    pub normalization: BcpdNormalization,
+}
+
+/// The normalised frames BCPD runs in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BcpdNormalization {
+    /// Each cloud centred on its own centroid and scaled to unit RMS spread
+    /// (Hirose's `-ue`): undoes a gross offset or size mismatch, but also
+    /// discards an alignment the clouds already have.
+    #[default]
+    Separate,
+    /// Both clouds with the target's centroid and scale: keeps the relative
+    /// position and size they arrive with (after a coarse registration,
+    /// which the separate frames would partly undo when the two surfaces
+    /// cover different parts of the heart).
+    Target,
 }
 
 impl Default for Bcpd {
@@ -109,6 +128,7 @@ impl Default for Bcpd {
             min_iterations: 30,
             posterior_variance: false,
             seed: 0,
+            normalization: BcpdNormalization::Separate,
         }
     }
 }
@@ -241,12 +261,9 @@ impl Bcpd {
         } else {
             Prior::low_rank(y, p.beta, p.nystrom_samples, p.rank, &mut rng)
         };
-        let target_index = if p.kdtree_sigma > 0.0 {
-            Some(KdTree::new(x).map_err(|e| RegistrationError::Numerical(e.to_string()))?)
-        } else {
-            None
-        };
         let volume = bounding_volume(x);
+        let mut nystrom_buffers = NystromBuffers::default();
+        let mut local_pairs = LocalPairs::default();
 
         let mut scale = 1.0;
         let mut rotation = Matrix3::identity();
@@ -282,14 +299,15 @@ impl Bcpd {
                 .zip(&variance)
                 .map(|(a, v)| a * (-dim / 2.0 * v * scale * scale / sigma2).exp())
                 .collect();
-            let products = match &target_index {
-                Some(index) if sigma < p.kdtree_sigma => Products::Local {
+            let products = match () {
+                _ if sigma < p.kdtree_sigma => Products::Local {
                     radius: (p.kdtree_radius_scale * sigma).min(p.kdtree_max_radius),
-                    target_index: index,
+                    pairs: &mut local_pairs,
                 },
                 _ if p.nystrom_samples > 0 => Products::Nystrom {
                     samples: p.nystrom_samples,
                     rng: &mut rng,
+                    buffers: &mut nystrom_buffers,
                 },
                 _ => Products::Exact,
             };
@@ -437,8 +455,13 @@ impl Bcpd {
         validate_inputs(source, target, MIN_POINTS)?;
         let degenerate =
             |c: &str| RegistrationError::Degenerate(format!("the {c} cloud has no spatial spread"));
-        let frame_y = Normalization::of(source).ok_or_else(|| degenerate("source"))?;
         let frame_x = Normalization::of(target).ok_or_else(|| degenerate("target"))?;
+        let frame_y = match p.normalization {
+            BcpdNormalization::Separate => {
+                Normalization::of(source).ok_or_else(|| degenerate("source"))?
+            }
+            BcpdNormalization::Target => frame_x,
+        };
         let pick = |cloud: &[Point3<f64>], salt: u64| {
             downsample::downsample(cloud, p.downsample, p.downsample_method, p.seed ^ salt)
         };

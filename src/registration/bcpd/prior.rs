@@ -14,9 +14,9 @@
 //! `q(z) = g(z, Z) U_K Λ_K^{-1/2}`, which reproduces `Q`'s rows at the source
 //! points, so the field evaluated there equals the displacement applied.
 
-use crate::registration::gmm::exp_nonpositive;
+use crate::registration::gmm::{exp_nonpositive, lane_dot, wide_vector_dispatch};
 use crate::registration::RegistrationError;
-use nalgebra::{DMatrix, Point3, Vector3};
+use nalgebra::{DMatrix, DVector, Point3, Vector3};
 use rand::seq::index::sample;
 use rand::Rng;
 use rayon::prelude::*;
@@ -70,6 +70,42 @@ fn numerical(what: &str) -> RegistrationError {
     RegistrationError::Numerical(format!(
         "{what} is not positive definite; raise lambda or beta"
     ))
+}
+
+/// `aᵀ b` for a tall `a` (M×K) and a skinny `b` (M×C, C ≤ 3 here): K·C
+/// contiguous column dot products (nalgebra's general product is far slower
+/// at these shapes than the vectorised dot).
+fn transpose_times(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64> {
+    let m = a.nrows();
+    let (sa, sb) = (a.as_slice(), b.as_slice());
+    DMatrix::from_fn(a.ncols(), b.ncols(), |k, d| {
+        dot_wide(&sa[k * m..(k + 1) * m], &sb[d * m..(d + 1) * m])
+    })
+}
+
+/// `a c` for a tall `a` (M×K) and a small `c` (K×C): each output column a
+/// sum of `a`'s columns.
+fn times_skinny(a: &DMatrix<f64>, c: &DMatrix<f64>) -> DMatrix<f64> {
+    let m = a.nrows();
+    let mut out = DMatrix::zeros(m, c.ncols());
+    for d in 0..c.ncols() {
+        let column = &mut out.as_mut_slice()[d * m..(d + 1) * m];
+        for k in 0..a.ncols() {
+            axpy_wide(c[(k, d)], &a.as_slice()[k * m..(k + 1) * m], column);
+        }
+    }
+    out
+}
+
+wide_vector_dispatch!(fn dot_wide => lane_dot(a: &[f64], b: &[f64]) -> f64);
+wide_vector_dispatch!(fn axpy_wide => axpy(alpha: f64, x: &[f64], y: &mut [f64]));
+
+/// `y += α x`.
+#[inline(always)]
+fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += alpha * xi;
+    }
 }
 
 impl Prior {
@@ -158,23 +194,25 @@ impl Prior {
             }
             Prior::LowRank { q, qt, .. } => {
                 let k = q.ncols();
-                let mut nuq = q.clone();
-                for (i, n) in nu.iter().enumerate() {
-                    nuq.row_mut(i).scale_mut(*n);
-                }
+                // diag(ν)·A column by column (contiguous in nalgebra's layout)
+                let nu_column = DVector::from_column_slice(nu);
+                let scale_rows = |mut a: DMatrix<f64>| {
+                    for mut col in a.column_iter_mut() {
+                        col.component_mul_assign(&nu_column);
+                    }
+                    a
+                };
+                let nuq = scale_rows(q.clone());
                 let mut b = qt * &nuq;
                 for d in 0..k {
                     b[(d, d)] += cc;
                 }
                 let chol = b.cholesky().ok_or_else(|| numerical("QᵀdiagνQ + cc·I"))?;
-                let mut nur = rm;
-                for (i, n) in nu.iter().enumerate() {
-                    nur.row_mut(i).scale_mut(*n);
-                }
-                let t = chol.solve(&(qt * &nur));
-                let w = (nur - nuq * t) / cc;
-                let qtw = qt * &w;
-                let v = matrix_to_rows(&(q * &qtw));
+                let nur = scale_rows(rm);
+                let t = chol.solve(&transpose_times(q, &nur));
+                let w = (nur - times_skinny(&nuq, &t)) / cc;
+                let qtw = transpose_times(q, &w);
+                let v = matrix_to_rows(&times_skinny(q, &qtw));
                 let variance = want_variance.then(|| {
                     let binv_qt = chol.solve(qt);
                     (0..nu.len())
