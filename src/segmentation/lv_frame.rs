@@ -25,6 +25,16 @@ pub const MAX_LV_EXTENT_MM: f64 = 150.0;
 /// Fewest myocardial voxels accepted; fewer means no LV is visible.
 pub const MIN_MYOCARDIUM_VOXELS: usize = 20;
 
+/// Smallest uptake region (ml) taken for the LV myocardium: a normal LV wall
+/// holds 90–150 ml, and even a wall cut by severe defects keeps tens of ml;
+/// smaller hollow regions are noise speckle (26-connected count noise forms
+/// small rings).
+pub const MIN_LV_REGION_ML: f64 = 20.0;
+
+/// Farthest an LV candidate's centroid may lie from the grid centre (mm): SAX
+/// reconstructions are centred on the LV.
+pub const MAX_LV_OFFSET_MM: f64 = 60.0;
+
 /// The LV frame in LPS mm.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LvFrame {
@@ -98,6 +108,13 @@ pub fn robust_max(values: &[f32]) -> f32 {
 /// first, because other organs (liver, gut) can outshine the LV.
 pub const CANDIDATE_THRESHOLDS: [f32; 6] = [0.25, 0.3, 0.35, 0.4, 0.5, 0.6];
 
+/// Tried only when no [`CANDIDATE_THRESHOLDS`] region is hollow: with severe
+/// defects in every territory the wall is barely brighter than the blurred
+/// cavity, which fills in at every lower threshold (the 60-case evaluation's
+/// case_019: LAD, LCX and RCA defects of severity ≈ 0.65, 14.6 mm FWHM; its LV
+/// becomes hollow only at 0.8 of the volume's robust maximum).
+pub const FALLBACK_THRESHOLDS: [f32; 3] = [0.7, 0.8, 0.9];
+
 /// The LV myocardium in a SPECT volume as a 0/1 mask, or `None` when no uptake
 /// region looks like an LV.
 ///
@@ -111,11 +128,14 @@ pub fn myocardium_mask(spect: &Volume<f32>, volume_peak: f32) -> Option<(Volume<
     // wins (to the voxel), the lower threshold on ties — a low threshold may merge
     // the LV with the body, a high one may break a defect wall apart
     let voxel = g_min_spacing(spect);
-    CANDIDATE_THRESHOLDS
-        .iter()
-        .filter_map(|&t| hollow_region(spect, t * volume_peak))
-        .min_by(|a, b| (a.2 / voxel).round().total_cmp(&(b.2 / voxel).round()))
-        .map(|(mask, peak, _)| (mask, peak))
+    let nearest_centre = |thresholds: &[f32]| {
+        thresholds
+            .iter()
+            .filter_map(|&t| hollow_region(spect, t * volume_peak))
+            .min_by(|a, b| (a.2 / voxel).round().total_cmp(&(b.2 / voxel).round()))
+            .map(|(mask, peak, _)| (mask, peak))
+    };
+    nearest_centre(&CANDIDATE_THRESHOLDS).or_else(|| nearest_centre(&FALLBACK_THRESHOLDS))
 }
 
 fn g_min_spacing(v: &Volume<f32>) -> f64 {
@@ -166,18 +186,26 @@ fn hollow_region(spect: &Volume<f32>, threshold: f32) -> Option<(Volume<u8>, f32
         let at: [usize; 3] = std::array::from_fn(|a| (sums[c][a] / n).round() as usize);
         id[g.offset(at[0], at[1], at[2])] as usize != c
     };
-    let hollows: Vec<usize> = (1..sizes.len())
-        .filter(|&c| sizes[c] >= MIN_MYOCARDIUM_VOXELS && heart_sized(c) && hollow(c))
-        .collect();
-    let largest = hollows.iter().map(|&c| sizes[c]).max()?;
-    // SAX reconstructions are centred on the LV: of the sizeable hollow regions,
-    // the one nearest the grid centre
     let centre: [f64; 3] = std::array::from_fn(|a| (g.dims[a] as f64 - 1.0) / 2.0);
     let off_centre = |c: usize| -> f64 {
         let n = sizes[c] as f64;
         let d = Vector3::from_fn(|a, _| (sums[c][a] / n - centre[a]) * g.spacing[a]);
         d.norm()
     };
+    let voxel_ml = g.spacing.iter().product::<f64>() / 1000.0;
+    // regression (case_054 of the 60-case evaluation): without the size and
+    // position rules a 26-voxel speckle ring 134 mm off centre was taken
+    let plausible = |c: usize| -> bool {
+        sizes[c] as f64 * voxel_ml >= MIN_LV_REGION_ML && off_centre(c) <= MAX_LV_OFFSET_MM
+    };
+    let hollows: Vec<usize> = (1..sizes.len())
+        .filter(|&c| {
+            sizes[c] >= MIN_MYOCARDIUM_VOXELS && heart_sized(c) && plausible(c) && hollow(c)
+        })
+        .collect();
+    let largest = hollows.iter().map(|&c| sizes[c]).max()?;
+    // SAX reconstructions are centred on the LV: of the sizeable hollow regions,
+    // the one nearest the grid centre
     let lv = hollows
         .into_iter()
         .filter(|&c| sizes[c] * 10 >= largest)
@@ -442,6 +470,72 @@ pub(crate) mod tests {
         assert!(f.axis.dot(&axis) > 0.99);
         let off = (f.apex - apex).norm();
         assert!(off < 6.0, "apex off by {off} mm");
+    }
+
+    /// Sets the cavity of [`lv_shell`]'s LV to `value` (as blur fills it in).
+    fn fill_cavity(v: &mut Volume<f32>, apex: &Point3<f64>, axis: &Unit<Vector3<f64>>, value: f32) {
+        let (long, short, wall) = (45.0, 28.0, 10.0);
+        let base_centre = apex + axis.as_ref() * long;
+        let g = v.geometry.clone();
+        for k in 0..g.dims[2] {
+            for j in 0..g.dims[1] {
+                for i in 0..g.dims[0] {
+                    let p = g.index_to_point(&Point3::new(i as f64, j as f64, k as f64));
+                    let d = p - base_centre;
+                    let along = d.dot(axis);
+                    let radial = (d - axis.as_ref() * along).norm();
+                    let cavity = along <= 0.0
+                        && (radial / (short - wall)).powi(2) + (along / (long - wall)).powi(2)
+                            <= 1.0;
+                    let o = g.offset(i, j, k);
+                    if cavity && v.data[o] < 100.0 {
+                        v.data[o] = value;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Regression test for case_019 of the 60-case evaluation ("no LV
+    /// myocardium found"): a cavity blurred to 70 % of the wall is part of the
+    /// uptake region at every candidate threshold, so only a fallback
+    /// threshold sees the LV as hollow.
+    #[test]
+    fn lv_with_a_cavity_nearly_as_bright_as_its_wall_is_found() {
+        let (mut v, apex, axis, _) = lv_shell(0.2, 3.2);
+        fill_cavity(&mut v, &apex, &axis, 70.0);
+        let f = find_lv_frame(&v).unwrap();
+        let angle = f.axis.dot(&axis).clamp(-1.0, 1.0).acos().to_degrees();
+        assert!(angle < 10.0, "axis off by {angle}°");
+        let off = (f.apex - apex).norm();
+        assert!(off < 8.0, "apex off by {off} mm");
+    }
+
+    /// Regression test for case_054: with the LV cavity blurred in, a bright
+    /// speckle ring far from the centre was the only hollow region at the
+    /// candidate thresholds, and was taken for the LV.
+    #[test]
+    fn small_off_centre_speckle_ring_is_not_taken_for_the_lv() {
+        let (mut v, apex, axis, _) = lv_shell(0.2, 3.2);
+        fill_cavity(&mut v, &apex, &axis, 70.0);
+        let g = v.geometry.clone();
+        // a hollow 3×3×3-voxel ring ~80 mm from the grid centre
+        let corner = g.point_to_index(&Point3::new(-50.0, 45.0, -45.0));
+        let c: [usize; 3] = std::array::from_fn(|a| corner[a].round() as usize);
+        for dk in 0..3 {
+            for dj in 0..3 {
+                for di in 0..3 {
+                    if (di, dj, dk) != (1, 1, 1) {
+                        let o = g.offset(c[0] + di, c[1] + dj, c[2] + dk);
+                        v.data[o] = 100.0;
+                    }
+                }
+            }
+        }
+        let f = find_lv_frame(&v).unwrap();
+        let off = (f.apex - apex).norm();
+        assert!(off < 8.0, "apex off by {off} mm");
+        assert!(f.axis.dot(&axis) > 0.98);
     }
 
     #[test]
