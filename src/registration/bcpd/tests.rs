@@ -180,3 +180,26 @@ fn bcpd_with_outliers_dirichlet_mixing_and_posterior_variance_still_beats_the_af
     eprintln!("bcpd++ (w, κ, Σ) {err:.3} mm vs affine {affine_err:.3} mm");
     assert!(err < affine_err, "{err} vs {affine_err}");
 }
+
+#[test]
+fn target_frame_normalisation_also_beats_the_best_affine_fit_and_keeps_the_transform_mm_to_mm() {
+    let (source, target) = deformed_pair(1500, 500, 11);
+    let params = Bcpd {
+        normalization: BcpdNormalization::Target,
+        ..fast_params()
+    };
+    let reg = params
+        .register(&source, &target, &CancelFlag::new())
+        .unwrap();
+    let affine = best_affine(&source);
+    let affine_err = correspondence_rmse(&source, |p| affine.transform_point(p));
+    let err = correspondence_rmse(&source, |p| reg.transform.apply(p));
+    assert!(
+        err < affine_err,
+        "bcpd++ {err} vs affine oracle {affine_err}"
+    );
+    assert!(reg.diagnostics.final_rmse_mm.unwrap() < 1.0);
+    // the parameter round-trips by name
+    let json = serde_json::to_value(&params).unwrap();
+    assert_eq!(json["normalization"], "target");
+}
