@@ -171,14 +171,23 @@ fn bcpd_with_outliers_dirichlet_mixing_and_posterior_variance_still_beats_the_af
         max_iterations: 150,
         ..Bcpd::default()
     };
-    let reg = params
-        .register(&source, &target, &CancelFlag::new())
-        .unwrap();
-    let affine = best_affine(&source);
-    let affine_err = correspondence_rmse(&source, |p| affine.transform_point(p));
-    let err = correspondence_rmse(&source, |p| reg.transform.apply(p));
+    let (err, affine_err, _) = error_and_affine_oracle(&params, &source, &target);
     eprintln!("bcpd++ (w, κ, Σ) {err:.3} mm vs affine {affine_err:.3} mm");
     assert!(err < affine_err, "{err} vs {affine_err}");
+}
+
+/// Registers, then returns the true-correspondence error, the best affine
+/// fit's, and the registration.
+fn error_and_affine_oracle(
+    params: &Bcpd,
+    source: &[Point3<f64>],
+    target: &[Point3<f64>],
+) -> (f64, f64, Registration) {
+    let reg = params.register(source, target, &CancelFlag::new()).unwrap();
+    let affine = best_affine(source);
+    let affine_err = correspondence_rmse(source, |p| affine.transform_point(p));
+    let err = correspondence_rmse(source, |p| reg.transform.apply(p));
+    (err, affine_err, reg)
 }
 
 #[test]
@@ -188,12 +197,7 @@ fn target_frame_normalisation_also_beats_the_best_affine_fit_and_keeps_the_trans
         normalization: BcpdNormalization::Target,
         ..fast_params()
     };
-    let reg = params
-        .register(&source, &target, &CancelFlag::new())
-        .unwrap();
-    let affine = best_affine(&source);
-    let affine_err = correspondence_rmse(&source, |p| affine.transform_point(p));
-    let err = correspondence_rmse(&source, |p| reg.transform.apply(p));
+    let (err, affine_err, reg) = error_and_affine_oracle(&params, &source, &target);
     assert!(
         err < affine_err,
         "bcpd++ {err} vs affine oracle {affine_err}"
