@@ -880,7 +880,8 @@ pub(crate) fn gaussian_kernel_matrix_into(
 }
 
 /// Defines `fn NAME(args)` that calls the `#[inline(always)]` function
-/// `PORTABLE(args)` from a copy compiled for AVX2+FMA when the CPU has them,
+/// `PORTABLE(args)` (or the body given, in the second form) from a copy
+/// compiled for AVX2+FMA when the CPU has them,
 /// so its loops are vectorised four doubles wide (the crate itself targets
 /// baseline x86-64, SSE2 only); elsewhere it calls `PORTABLE` directly.
 macro_rules! wide_vector_dispatch {
@@ -901,6 +902,18 @@ macro_rules! wide_vector_dispatch {
                 }
             }
             $portable($($arg),*)
+        }
+    };
+    // the body given here: compiled once per copy, nothing else calls it
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn portable($($arg: $ty),*) $(-> $ret)? $body
+            $crate::registration::gmm::wide_vector_dispatch!(
+                fn dispatch => portable($($arg: $ty),*) $(-> $ret)?
+            );
+            dispatch($($arg),*)
         }
     };
 }

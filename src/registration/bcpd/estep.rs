@@ -255,32 +255,25 @@ fn weighted_row_sums(rows: &[f64], len: usize, weights: &[&[f64]]) -> Vec<Vec<f6
 }
 
 wide_vector_dispatch!(
-    fn accumulate_rows => accumulate_rows_portable(
+    /// Adds `w_i · row_i` of `block`'s rows into `acc`, for each weight column
+    /// (`first` is the block's first row index into the weights).
+    fn accumulate_rows(
         block: &[f64],
         len: usize,
         weights: &[&[f64]],
         first: usize,
         acc: &mut [Vec<f64>],
-    )
-);
-
-#[inline(always)]
-fn accumulate_rows_portable(
-    block: &[f64],
-    len: usize,
-    weights: &[&[f64]],
-    first: usize,
-    acc: &mut [Vec<f64>],
-) {
-    for (r, row) in block.chunks_exact(len).enumerate() {
-        for (a, w) in acc.iter_mut().zip(weights) {
-            let wi = w[first + r];
-            for (s, k) in a.iter_mut().zip(row) {
-                *s += k * wi;
+    ) {
+        for (r, row) in block.chunks_exact(len).enumerate() {
+            for (a, w) in acc.iter_mut().zip(weights) {
+                let wi = w[first + r];
+                for (s, k) in a.iter_mut().zip(row) {
+                    *s += k * wi;
+                }
             }
         }
     }
-}
+);
 
 /// `row · column` for every row of the row-major `rows` and each column.
 fn row_dots<const COLUMNS: usize>(rows: &[f64], columns: [&[f64]; COLUMNS]) -> Vec<[f64; COLUMNS]> {
@@ -295,21 +288,19 @@ fn row_dots<const COLUMNS: usize>(rows: &[f64], columns: [&[f64]; COLUMNS]) -> V
 }
 
 wide_vector_dispatch!(
-    fn block_dots => block_dots_portable(block: &[f64], columns: &[&[f64]], out: &mut [f64])
-);
-
-#[inline(always)]
-fn block_dots_portable(block: &[f64], columns: &[&[f64]], out: &mut [f64]) {
-    let len = columns[0].len();
-    for (row, dots) in block
-        .chunks_exact(len)
-        .zip(out.chunks_exact_mut(columns.len()))
-    {
-        for (d, col) in dots.iter_mut().zip(columns) {
-            *d = lane_dot(row, col);
+    /// `out` = every row of `block` dotted with each column, row by row.
+    fn block_dots(block: &[f64], columns: &[&[f64]], out: &mut [f64]) {
+        let len = columns[0].len();
+        for (row, dots) in block
+            .chunks_exact(len)
+            .zip(out.chunks_exact_mut(columns.len()))
+        {
+            for (d, col) in dots.iter_mut().zip(columns) {
+                *d = lane_dot(row, col);
+            }
         }
     }
-}
+);
 
 /// The Nyström landmarks `Z`: `samples` points drawn from X ∪ Y.
 fn nystrom_landmarks<R: Rng>(
@@ -381,7 +372,10 @@ fn nystrom(
 }
 
 wide_vector_dispatch!(
-    fn target_rows => target_rows_portable(
+    /// Per target row of `block`: its kernel row against the landmarks `z`,
+    /// `q_n` from the row's sum `row · a`, `f_n` into `inlier`, and its share
+    /// of `K_ZX [q, q∘x]` added into `g`.
+    fn target_rows(
         block: &[Point3<f64>],
         z: [&[f64]; 3],
         inv: f64,
@@ -389,31 +383,20 @@ wide_vector_dispatch!(
         c: f64,
         inlier: &mut [f64],
         g: &mut [Vec<f64>; 4],
-    )
-);
-
-#[inline(always)]
-fn target_rows_portable(
-    block: &[Point3<f64>],
-    z: [&[f64]; 3],
-    inv: f64,
-    a: &[f64],
-    c: f64,
-    inlier: &mut [f64],
-    g: &mut [Vec<f64>; 4],
-) {
-    let mut row = vec![0.0; a.len()];
-    for (xn, f) in block.iter().zip(inlier) {
-        kernel_rows_portable(&mut row, std::slice::from_ref(xn), z, inv);
-        let (q, fraction) = normaliser(lane_dot(&row, a), c);
-        *f = fraction;
-        for (column, w) in g.iter_mut().zip([q, q * xn.x, q * xn.y, q * xn.z]) {
-            for (acc, k) in column.iter_mut().zip(&row) {
-                *acc += k * w;
+    ) {
+        let mut row = vec![0.0; a.len()];
+        for (xn, f) in block.iter().zip(inlier) {
+            kernel_rows_portable(&mut row, std::slice::from_ref(xn), z, inv);
+            let (q, fraction) = normaliser(lane_dot(&row, a), c);
+            *f = fraction;
+            for (column, w) in g.iter_mut().zip([q, q * xn.x, q * xn.y, q * xn.z]) {
+                for (acc, k) in column.iter_mut().zip(&row) {
+                    *acc += k * w;
+                }
             }
         }
     }
-}
+);
 
 /// Cholesky of a Gram matrix with a jitter grown until it succeeds (landmarks
 /// can coincide, and a wide kernel makes the matrix numerically singular).
