@@ -16,8 +16,9 @@
 //! landmarks and voxel grids go through exactly the map the points went through.
 //!
 //! Units: both clouds are first normalised separately to zero mean and unit RMS
-//! coordinate spread (as Hirose's `bcpd -u e`), so `β`, `f`, `d·σ`, `e` and the
-//! tolerance are in those normalised units; the returned transform is mm → mm:
+//! coordinate spread (as Hirose's `bcpd -u e`; or both with the target's, see
+//! [`BcpdNormalization`]), so `β`, `f`, `d·σ`, `e` and the tolerance are in
+//! those normalised units; the returned transform is mm → mm:
 //! a displacement stage (the field, in mm on the SPECT side) then one linear
 //! stage `p ↦ σ_x·(s R (p − μ_y)/σ_y + t) + μ_x`.
 
