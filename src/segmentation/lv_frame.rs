@@ -194,7 +194,7 @@ fn hollow_region(spect: &Volume<f32>, threshold: f32) -> Option<(Volume<u8>, f32
     };
     let voxel_ml = g.spacing.iter().product::<f64>() / 1000.0;
     // regression (case_054 of the 60-case evaluation): without the size and
-    // position rules a 26-voxel speckle ring 134 mm off centre was taken
+    // position rules a small speckle ring far off centre was taken
     let plausible = |c: usize| -> bool {
         sizes[c] as f64 * voxel_ml >= MIN_LV_REGION_ML && off_centre(c) <= MAX_LV_OFFSET_MM
     };
