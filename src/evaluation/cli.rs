@@ -7,6 +7,7 @@ use super::results::{from_csv, ResultRow};
 use super::run::{evaluate_cohort, CaseOutcome, EvaluationSettings};
 use super::tables::display_name;
 use super::write_outputs;
+use crate::registration::cli::json_argument;
 use crate::registration::Method;
 use crate::segmentation::cli::EvalSegmentationArgs;
 use crate::segmentation::{ModelPool, ModelsConfig, OrtRuntime};
@@ -104,14 +105,7 @@ pub fn parse_methods_with_params(spec: &str, params: Option<&str>) -> Result<Vec
     let Some(params) = params else {
         return Ok(methods);
     };
-    let text = match params.strip_prefix('@') {
-        Some(path) => std::fs::read_to_string(path)
-            .with_context(|| format!("reading --method-params file {path}"))?,
-        None => params.to_string(),
-    };
-    let serde_json::Value::Object(map) =
-        serde_json::from_str(&text).context("--method-params is not valid JSON")?
-    else {
+    let serde_json::Value::Object(map) = json_argument(params, "--method-params")? else {
         bail!("--method-params must be a JSON object from method name to parameters");
     };
     for key in map.keys() {

@@ -346,7 +346,8 @@ pub(super) fn run(
     .map_err(PipelineError::from_fusion)?;
     if fused.inverse_consistency.folded_nodes > 0 {
         notes.push(format!(
-            "the {} displacement folds at {} of the inverse lattice nodes (worst residual {:.2} mm);              they were filled from their neighbours: inverse consistency there is {:.2} mm at worst",
+            "the {} displacement folds at {} of the inverse lattice nodes (worst residual {:.2} mm); \
+             they were filled from their neighbours: inverse consistency there is {:.2} mm at worst",
             main.method.name(),
             fused.inverse_consistency.folded_nodes,
             fused.inverse_consistency.folded_residual_max_mm,

@@ -40,6 +40,21 @@ pub struct RegisterArgs {
     pub threads: Option<usize>,
 }
 
+/// A JSON command-line value, given inline or as `@FILE` (read from that
+/// file); `flag` names the option in the errors.
+///
+/// # Errors
+/// An unreadable file or text that is not JSON.
+pub fn json_argument(text: &str, flag: &str) -> anyhow::Result<Value> {
+    let body = match text.strip_prefix('@') {
+        Some(path) => {
+            std::fs::read_to_string(path).with_context(|| format!("reading {flag} file {path}"))?
+        }
+        None => text.to_string(),
+    };
+    serde_json::from_str(&body).with_context(|| format!("{flag} is not valid JSON"))
+}
+
 /// Runs `cardiofuse register`.
 ///
 /// # Errors
@@ -56,14 +71,7 @@ pub fn run(args: RegisterArgs) -> anyhow::Result<()> {
     }
     let params: Option<Value> = match &args.params {
         None => None,
-        Some(text) => {
-            let body = match text.strip_prefix('@') {
-                Some(path) => std::fs::read_to_string(path)
-                    .with_context(|| format!("reading --params file {path}"))?,
-                None => text.clone(),
-            };
-            Some(serde_json::from_str(&body).context("--params is not valid JSON")?)
-        }
+        Some(text) => Some(json_argument(text, "--params")?),
     };
     let method = Method::from_name(&args.method, params)?;
     let source = read_points(&args.source)?;

@@ -229,47 +229,33 @@ const LOCAL_TASKS: usize = 16;
 /// of the floating-point sums, hence the result, does not depend on threads.
 const ROWS_PER_TASK: usize = 256;
 
-/// `Σ_i w_i · row_i` over the row-major `rows` (each `len` long), for each of
-/// the weight columns in `weights` (one value per row each): `len × cols`
-/// column sums, reduced in fixed-size chunks then added in order.
-fn weighted_row_sums(rows: &[f64], len: usize, weights: &[&[f64]]) -> Vec<Vec<f64>> {
-    let partials: Vec<Vec<Vec<f64>>> = rows
+/// `Σ_i w_i · row_i` over the row-major `rows` (each `len` long), reduced in
+/// fixed-size chunks then added in order.
+fn weighted_row_sum(rows: &[f64], len: usize, weights: &[f64]) -> Vec<f64> {
+    let partials: Vec<Vec<f64>> = rows
         .par_chunks(ROWS_PER_TASK * len)
-        .enumerate()
-        .map(|(chunk, block)| {
-            let first = chunk * ROWS_PER_TASK;
-            let mut acc = vec![vec![0.0; len]; weights.len()];
-            accumulate_rows(block, len, weights, first, &mut acc);
+        .zip(weights.par_chunks(ROWS_PER_TASK))
+        .map(|(block, w)| {
+            let mut acc = vec![0.0; len];
+            accumulate_rows(block, w, &mut acc);
             acc
         })
         .collect();
-    let mut total = vec![vec![0.0; len]; weights.len()];
+    let mut total = vec![0.0; len];
     for part in partials {
-        for (t, p) in total.iter_mut().zip(part) {
-            for (s, v) in t.iter_mut().zip(p) {
-                *s += v;
-            }
+        for (s, v) in total.iter_mut().zip(part) {
+            *s += v;
         }
     }
     total
 }
 
 wide_vector_dispatch!(
-    /// Adds `w_i · row_i` of `block`'s rows into `acc`, for each weight column
-    /// (`first` is the block's first row index into the weights).
-    fn accumulate_rows(
-        block: &[f64],
-        len: usize,
-        weights: &[&[f64]],
-        first: usize,
-        acc: &mut [Vec<f64>],
-    ) {
-        for (r, row) in block.chunks_exact(len).enumerate() {
-            for (a, w) in acc.iter_mut().zip(weights) {
-                let wi = w[first + r];
-                for (s, k) in a.iter_mut().zip(row) {
-                    *s += k * wi;
-                }
+    /// Adds `w_i · row_i` of `block`'s rows into `acc`.
+    fn accumulate_rows(block: &[f64], weights: &[f64], acc: &mut [f64]) {
+        for (row, &w) in block.chunks_exact(acc.len()).zip(weights) {
+            for (s, k) in acc.iter_mut().zip(row) {
+                *s += k * w;
             }
         }
     }
@@ -334,7 +320,7 @@ fn nystrom(
     gaussian_kernel_matrix_into(&mut buffers.kyz, y, z, inv);
     let kyz = &buffers.kyz;
     // Kᵀb: e = K_ZY b, a = K_ZZ⁻¹ e, sums_n = K_XZ a
-    let e = weighted_row_sums(kyz, j, &[b]).remove(0);
+    let e = weighted_row_sum(kyz, j, b);
     let a = chol.solve(&DVector::from_vec(e));
     // The target side in one pass, its kernel rows never stored (they would
     // be the largest block and make the step memory-bound): per target row,

@@ -300,17 +300,19 @@ impl Bcpd {
                 .zip(&variance)
                 .map(|(a, v)| a * (-dim / 2.0 * v * scale * scale / sigma2).exp())
                 .collect();
-            let products = match () {
-                _ if sigma < p.kdtree_sigma => Products::Local {
+            let products = if sigma < p.kdtree_sigma {
+                Products::Local {
                     radius: (p.kdtree_radius_scale * sigma).min(p.kdtree_max_radius),
                     pairs: &mut local_pairs,
-                },
-                _ if p.nystrom_samples > 0 => Products::Nystrom {
+                }
+            } else if p.nystrom_samples > 0 {
+                Products::Nystrom {
                     samples: p.nystrom_samples,
                     rng: &mut rng,
                     buffers: &mut nystrom_buffers,
-                },
-                _ => Products::Exact,
+                }
+            } else {
+                Products::Exact
             };
             let mut matching = match_points(x, &moved, &b, sigma2, c, products, cancel)?;
             for nu in &mut matching.nu {
