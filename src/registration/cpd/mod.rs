@@ -19,7 +19,7 @@ pub mod rigid;
 pub use affine::CpdAffine;
 pub use rigid::CpdRigid;
 
-use super::gmm::{EStepMode, GaussianMixture, PairCache};
+use super::gmm::{EStepMode, GaussianMixture, PairCache, Tiles};
 use super::icp::{invalid, rms_residual, validate_inputs};
 use super::procrustes::WeightedMoments;
 use super::{affine_matrix, Diagnostics, Registration, RegistrationError, Transform};
@@ -176,6 +176,7 @@ where
     let mut clustering = settings.cluster_cell_fraction > 0.0;
     let mut clustered_iterations = 0;
     let mut pair_cache = PairCache::default();
+    let (target_tiles, source_tiles) = (Tiles::new(&x), Tiles::new(&y));
     while iterations < settings.max_iterations {
         if cancel.is_cancelled() {
             return Err(RegistrationError::Cancelled);
@@ -219,7 +220,13 @@ where
                     EStepMode::Truncated { epsilon } => {
                         mixture.e_step_truncated_cached(&x, epsilon, &mut pair_cache, cancel)?
                     }
-                    EStepMode::Exact => mixture.e_step(&x, mode, cancel)?,
+                    EStepMode::Exact => mixture.e_step_tiled(
+                        &x,
+                        settings.kdtree_epsilon,
+                        &target_tiles,
+                        &source_tiles,
+                        cancel,
+                    )?,
                 };
                 // negative log-likelihood up to a constant (the reference's L)
                 let nll = -resp.sum_log_denominator + 1.5 * n * sigma2.ln();
