@@ -24,10 +24,13 @@ pub struct CpdRigid {
     pub tolerance: f64,
     /// Initial σ² (mm²); default `Σₘₙ |xₙ − yₘ|² / (3NM)` as in the paper.
     pub sigma2: Option<f64>,
-    /// Use the truncated k-d tree E-step once σ is below this fraction of the
-    /// target's RMS radius (default 0.1; 0 = always exact).
+    /// Use the truncated E-step on per-target candidate lists once σ is
+    /// below this fraction of the target's RMS radius (default 0.1; 0 =
+    /// never); above it, the tiled sweep (exact rows over the tile pairs
+    /// within the truncation radius).
     pub kdtree_sigma_fraction: f64,
-    /// Relative kernel value dropped by the truncated E-step (default 1e-10).
+    /// Relative kernel value dropped by the truncated E-step and the tiled
+    /// sweep (default 1e-10).
     pub kdtree_epsilon: f64,
     /// While σ is wide, bin both clouds into voxels of edge
     /// `cluster_cell_fraction · σ` and run the E-step on the cells
