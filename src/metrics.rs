@@ -82,6 +82,102 @@ pub fn mean_point_error(
     Ok(d.iter().sum::<f64>() / d.len() as f64)
 }
 
+/// Nearest registered points that place the local surface in
+/// [`mean_surface_error`]: enough for a least-squares quadric patch (6
+/// coefficients) with a little redundancy, about two sample spacings across.
+const SURFACE_PATCH_POINTS: usize = 10;
+
+/// MPE to the registered SPECT *surface* rather than to its nearest sample:
+/// for each CTA point, the distance to the quadric patch fitted (least
+/// squares, heights over the patch's own tangent plane) to its
+/// [`SURFACE_PATCH_POINTS`] nearest registered points when the point lies
+/// over that patch, never more than the distance to the nearest registered
+/// point (which lies on the surface). With
+/// samples a spacing `h` apart, the nearest-sample distance of
+/// [`mean_point_error`] adds up to ≈ 0.4·h for a map that slides the surface
+/// along itself (≈ 1 mm for the phantom's 2.5 mm truth sampling), which this
+/// figure does not.
+///
+/// # Errors
+/// [`MetricsError`] for empty or non-finite sets.
+pub fn mean_surface_error(
+    cta: &[Point3<f64>],
+    registered_spect: &[Point3<f64>],
+) -> Result<f64, MetricsError> {
+    check_finite(cta, "CTA")?;
+    check_finite(registered_spect, "registered SPECT")?;
+    let tree =
+        KdTree::new(registered_spect).map_err(|e| MetricsError::Degenerate(e.to_string()))?;
+    let k = SURFACE_PATCH_POINTS.min(registered_spect.len());
+    let total: f64 = cta
+        .iter()
+        .map(|x| {
+            let patch: Vec<Point3<f64>> = tree
+                .nearest_k(x, k)
+                .iter()
+                .map(|n| registered_spect[n.index])
+                .collect();
+            let nearest = (x - patch[0]).norm();
+            distance_to_patch(x, &patch).map_or(nearest, |d| d.min(nearest))
+        })
+        .sum();
+    Ok(total / cta.len() as f64)
+}
+
+/// Distance from `x` to the least-squares quadric through `patch` (heights
+/// `h = c₀ + c₁u + c₂v + c₃u² + c₄uv + c₅v²` over the patch's tangent plane:
+/// a plane alone would sit ≈ 0.1 mm inside a surface curved at 30 mm radius
+/// across such a patch), to first order in the patch's slope; `None` for a
+/// patch too small or degenerate to fit, or `x` not over it (past the rim of
+/// a cut surface the patch says nothing).
+fn distance_to_patch(x: &Point3<f64>, patch: &[Point3<f64>]) -> Option<f64> {
+    if patch.len() < 6 {
+        return None;
+    }
+    let centre = centroid(patch)?;
+    let mut scatter = nalgebra::Matrix3::zeros();
+    for p in patch {
+        let d = p - centre;
+        scatter += d * d.transpose();
+    }
+    let eigen = nalgebra::SymmetricEigen::new(scatter);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eigen.eigenvalues[a].total_cmp(&eigen.eigenvalues[b]));
+    let axis = |k: usize| -> Vector3<f64> { eigen.eigenvectors.column(order[k]).into() };
+    let (normal, u, v) = (axis(0), axis(2), axis(1));
+    let local = |p: &Point3<f64>| {
+        let d = p - centre;
+        (u.dot(&d), v.dot(&d), normal.dot(&d))
+    };
+    let terms = |a: f64, b: f64| [1.0, a, b, a * a, a * b, b * b];
+    let mut design = nalgebra::DMatrix::zeros(patch.len(), 6);
+    let mut heights = nalgebra::DVector::zeros(patch.len());
+    let mut radius: f64 = 0.0;
+    for (row, p) in patch.iter().enumerate() {
+        let (a, b, h) = local(p);
+        for (col, t) in terms(a, b).into_iter().enumerate() {
+            design[(row, col)] = t;
+        }
+        heights[row] = h;
+        radius = radius.max(a.hypot(b));
+    }
+    let (a, b, h) = local(x);
+    if a.hypot(b) > radius {
+        return None;
+    }
+    let c = design.svd(true, true).solve(&heights, 1e-12).ok()?;
+    if c.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    let fitted: f64 = terms(a, b).iter().zip(c.iter()).map(|(t, k)| t * k).sum();
+    let slope = Vector3::new(
+        c[1] + 2.0 * c[3] * a + c[4] * b,
+        c[2] + c[4] * a + 2.0 * c[5] * b,
+        0.0,
+    );
+    Some((h - fitted).abs() / (1.0 + slope.norm_squared()).sqrt())
+}
+
 /// Mean distance between index-corresponding points (mm).
 ///
 /// # Errors
@@ -226,6 +322,9 @@ pub struct Truth<'a> {
 pub struct PaperMetrics {
     /// MPE (mm), formula 15.
     pub mpe_mm: f64,
+    /// MPE to the registered surface instead of its nearest sample (mm),
+    /// [`mean_surface_error`].
+    pub mpe_surface_mm: f64,
     /// AE (degrees), formula 16.
     pub ae_deg: f64,
     /// MGE (mm).
@@ -257,6 +356,7 @@ impl PaperMetrics {
         };
         Ok(PaperMetrics {
             mpe_mm: mean_point_error(truth.cta_lv, &moved)?,
+            mpe_surface_mm: mean_surface_error(truth.cta_lv, &moved)?,
             ae_deg: apex_angle_deg(&truth.cta_apex, &spect_to_cta(&truth.spect_apex), &centre)?,
             mge_mm: mean_groove_error(truth.cta_grooves, &grooves)?,
             gce_mm: groove_centre_error(truth.cta_grooves, &grooves)?,
@@ -292,6 +392,50 @@ mod tests {
         // every slid point but the last lands on a CTA point; CTA point 0 has its NN at distance 1
         assert!((mean_point_error(&cta, &slid).unwrap() - 0.01).abs() < 1e-12);
         assert!((mean_paired_distance(&slid, &cta).unwrap() - 1.0).abs() < 1e-12);
+    }
+
+    /// Points about `n` apart on a sphere of radius `r` (golden spiral).
+    fn sphere(r: f64, spacing: f64) -> Vec<Point3<f64>> {
+        let n = (4.0 * std::f64::consts::PI * r * r / (spacing * spacing)).round() as usize;
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let rho = (1.0 - z * z).sqrt();
+                let phi = golden * i as f64;
+                Point3::new(r * rho * phi.cos(), r * rho * phi.sin(), r * z)
+            })
+            .collect()
+    }
+
+    /// A sphere slid along itself (turned about its centre) is at distance 0
+    /// from itself as a surface, though its samples moved off each other's;
+    /// a concentric sphere 1 mm larger is 1 mm away by both figures.
+    #[test]
+    fn surface_mpe_is_blind_to_the_sampling_but_not_to_an_offset() {
+        let cta = sphere(30.0, 2.5);
+        let turn = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 0.05);
+        let slid: Vec<Point3<f64>> = cta.iter().map(|p| turn * p).collect();
+        let nearest = mean_point_error(&cta, &slid).unwrap();
+        let surface = mean_surface_error(&cta, &slid).unwrap();
+        assert!(nearest > 0.6, "{nearest}");
+        assert!(surface < 0.1, "{surface}");
+        let larger = sphere(31.0, 2.5);
+        let offset = mean_surface_error(&cta, &larger).unwrap();
+        assert!((offset - 1.0).abs() < 0.05, "{offset}");
+        assert!((mean_point_error(&cta, &larger).unwrap() - 1.0) > 0.1);
+    }
+
+    /// Past the rim of a cut surface the distance is to its nearest point.
+    #[test]
+    fn surface_mpe_past_the_rim_of_a_patch_is_the_nearest_point_distance() {
+        let plane: Vec<Point3<f64>> = (0..10)
+            .flat_map(|i| (0..10).map(move |j| Point3::new(i as f64, j as f64, 0.0)))
+            .collect();
+        let beyond = [Point3::new(15.0, 4.0, 0.0)];
+        assert!((mean_surface_error(&beyond, &plane).unwrap() - 6.0).abs() < 1e-12);
+        let above = [Point3::new(4.3, 4.6, 2.0)];
+        assert!((mean_surface_error(&above, &plane).unwrap() - 2.0).abs() < 1e-6);
     }
 
     #[test]

@@ -20,6 +20,9 @@ pub struct ResultRow {
     /// MPE (mm): mean over truth CTA epicardium points of the distance to the
     /// nearest truth SPECT epicardium point moved by the estimate.
     pub mpe_mm: Option<f64>,
+    /// MPE to the moved truth SPECT surface instead of its nearest sample
+    /// (mm; [`crate::metrics::mean_surface_error`]).
+    pub mpe_surface_mm: Option<f64>,
     /// AE (degrees).
     pub ae_deg: Option<f64>,
     /// MGE (mm).
@@ -48,6 +51,8 @@ pub struct ResultRow {
 pub enum Metric {
     /// Nearest-neighbour point-cloud distance (paper formula 15).
     Mpe,
+    /// The same to the surface instead of its nearest sample.
+    MpeSurface,
     /// Apex angle (formula 16).
     Ae,
     /// Mean groove landmark distance.
@@ -64,8 +69,9 @@ pub enum Metric {
 
 impl Metric {
     /// All, in table order (the paper's four first).
-    pub const ALL: [Metric; 7] = [
+    pub const ALL: [Metric; 8] = [
         Metric::Mpe,
+        Metric::MpeSurface,
         Metric::Ae,
         Metric::Mge,
         Metric::Gce,
@@ -78,6 +84,7 @@ impl Metric {
     pub fn label(self) -> &'static str {
         match self {
             Metric::Mpe => "MPE(mm)",
+            Metric::MpeSurface => "MPE to the surface(mm)",
             Metric::Ae => "AE(°)",
             Metric::Mge => "MGE(mm)",
             Metric::Gce => "GCE(mm)",
@@ -91,6 +98,7 @@ impl Metric {
     pub fn plot_title(self) -> &'static str {
         match self {
             Metric::Mpe => "MPE (MM)",
+            Metric::MpeSurface => "MPE TO THE SURFACE (MM)",
             Metric::Ae => "AE (DEG)",
             Metric::Mge => "MGE (MM)",
             Metric::Gce => "GCE (MM)",
@@ -104,6 +112,7 @@ impl Metric {
     pub fn file_stem(self) -> &'static str {
         match self {
             Metric::Mpe => "mpe",
+            Metric::MpeSurface => "mpe_surface",
             Metric::Ae => "ae",
             Metric::Mge => "mge",
             Metric::Gce => "gce",
@@ -122,6 +131,7 @@ impl Metric {
     pub fn of(self, row: &ResultRow) -> Option<f64> {
         match self {
             Metric::Mpe => row.mpe_mm,
+            Metric::MpeSurface => row.mpe_surface_mm,
             Metric::Ae => row.ae_deg,
             Metric::Mge => row.mge_mm,
             Metric::Gce => row.gce_mm,
@@ -133,12 +143,13 @@ impl Metric {
 }
 
 /// Column names of `results.csv`, in order.
-pub const CSV_HEADER: [&str; 14] = [
+pub const CSV_HEADER: [&str; 15] = [
     "case",
     "seed",
     "method",
     "coarse",
     "mpe_mm",
+    "mpe_surface_mm",
     "ae_deg",
     "mge_mm",
     "gce_mm",
@@ -177,6 +188,7 @@ pub fn to_csv(rows: &[ResultRow]) -> String {
             quote(&r.method),
             r.coarse.to_string(),
             number(r.mpe_mm),
+            number(r.mpe_surface_mm),
             number(r.ae_deg),
             number(r.mge_mm),
             number(r.gce_mm),
@@ -253,48 +265,62 @@ pub fn from_csv(text: &str) -> Result<Vec<ResultRow>, EvaluationError> {
     let Some(header) = recs.first() else {
         return Err(bad(1, "empty file".into()));
     };
-    if header.iter().map(String::as_str).ne(CSV_HEADER) {
+    // files written before `mpe_surface_mm` existed read with it missing
+    let legacy: Vec<&str> = CSV_HEADER
+        .iter()
+        .copied()
+        .filter(|&c| c != "mpe_surface_mm")
+        .collect();
+    let names: Vec<&str> = header.iter().map(String::as_str).collect();
+    if names != CSV_HEADER && names != legacy {
         return Err(bad(1, format!("header is not {}", CSV_HEADER.join(","))));
     }
+    let column = |name: &str| names.iter().position(|&c| c == name);
     let mut rows = Vec::new();
     for (n, rec) in recs.iter().enumerate().skip(1) {
         let line = n + 1;
-        if rec.len() != CSV_HEADER.len() {
+        if rec.len() != names.len() {
             return Err(bad(
                 line,
-                format!("{} fields, expected {}", rec.len(), CSV_HEADER.len()),
+                format!("{} fields, expected {}", rec.len(), names.len()),
             ));
         }
-        let num = |i: usize| -> Result<Option<f64>, EvaluationError> {
-            if rec[i].is_empty() {
+        let text = |name: &str| column(name).map_or("", |i| rec[i].as_str());
+        let num = |name: &str| -> Result<Option<f64>, EvaluationError> {
+            let field = text(name);
+            if field.is_empty() {
                 return Ok(None);
             }
-            rec[i].parse::<f64>().map(Some).map_err(|_| {
-                bad(
-                    line,
-                    format!("{} is not a number: {:?}", CSV_HEADER[i], rec[i]),
-                )
-            })
+            field
+                .parse::<f64>()
+                .map(Some)
+                .map_err(|_| bad(line, format!("{name} is not a number: {field:?}")))
         };
         rows.push(ResultRow {
-            case: rec[0].clone(),
-            seed: rec[1]
+            case: text("case").to_string(),
+            seed: text("seed")
                 .parse()
-                .map_err(|_| bad(line, format!("seed is not an integer: {:?}", rec[1])))?,
-            method: rec[2].clone(),
-            coarse: rec[3]
-                .parse()
-                .map_err(|_| bad(line, format!("coarse is not true/false: {:?}", rec[3])))?,
-            mpe_mm: num(4)?,
-            ae_deg: num(5)?,
-            mge_mm: num(6)?,
-            gce_mm: num(7)?,
-            mpe_correspondence_mm: num(8)?,
-            dice: num(9)?,
-            fine_s: num(10)?,
-            coarse_s: num(11)?,
-            segmentation_s: num(12)?,
-            error: (!rec[13].is_empty()).then(|| rec[13].clone()),
+                .map_err(|_| bad(line, format!("seed is not an integer: {:?}", text("seed"))))?,
+            method: text("method").to_string(),
+            coarse: text("coarse").parse().map_err(|_| {
+                bad(
+                    line,
+                    format!("coarse is not true/false: {:?}", text("coarse")),
+                )
+            })?,
+            mpe_mm: num("mpe_mm")?,
+            mpe_surface_mm: num("mpe_surface_mm")?,
+            ae_deg: num("ae_deg")?,
+            mge_mm: num("mge_mm")?,
+            gce_mm: num("gce_mm")?,
+            mpe_correspondence_mm: num("mpe_correspondence_mm")?,
+            dice: num("dice")?,
+            fine_s: num("fine_s")?,
+            coarse_s: num("coarse_s")?,
+            segmentation_s: num("segmentation_s")?,
+            error: Some(text("error"))
+                .filter(|e| !e.is_empty())
+                .map(str::to_string),
         });
     }
     Ok(rows)
@@ -311,6 +337,7 @@ pub(crate) mod tests {
             method: method.into(),
             coarse,
             mpe_mm: Some(1.25),
+            mpe_surface_mm: Some(0.75),
             ae_deg: Some(ae),
             mge_mm: Some(3.0),
             gce_mm: Some(2.0),
@@ -335,6 +362,17 @@ pub(crate) mod tests {
         let text = to_csv(&rows);
         assert!(text.starts_with("case,seed,method,coarse,mpe_mm,"));
         assert_eq!(from_csv(&text).unwrap(), rows);
+    }
+
+    /// CSVs committed before the surface MPE existed still read (`--replot`).
+    #[test]
+    fn csv_without_the_surface_mpe_column_reads_with_it_missing() {
+        let mut r = row("case_001", "cpd-rigid", true, 3.5);
+        let text = to_csv(std::slice::from_ref(&r))
+            .replace("mpe_mm,mpe_surface_mm,", "mpe_mm,")
+            .replace(",1.25,0.75,", ",1.25,");
+        r.mpe_surface_mm = None;
+        assert_eq!(from_csv(&text).unwrap(), vec![r]);
     }
 
     #[test]

@@ -78,6 +78,7 @@ fn empty_row(name: &str, seed: u64, method: &Method, coarse: bool) -> ResultRow 
         method: method.name().to_string(),
         coarse,
         mpe_mm: None,
+        mpe_surface_mm: None,
         ae_deg: None,
         mge_mm: None,
         gce_mm: None,
@@ -190,6 +191,7 @@ pub fn evaluate_case(
             match PaperMetrics::evaluate(&truth, |q| map.apply(q)) {
                 Ok(m) => {
                     row.mpe_mm = Some(m.mpe_mm);
+                    row.mpe_surface_mm = Some(m.mpe_surface_mm);
                     row.ae_deg = Some(m.ae_deg);
                     row.mge_mm = Some(m.mge_mm);
                     row.gce_mm = Some(m.gce_mm);
