@@ -158,6 +158,12 @@ fn bcpd_job_on_an_unseen_phantom_writes_every_artifact_and_meets_the_truth() {
     assert!(ae < 10.0, "apex angle {ae}°");
     assert!(gce < 8.0, "groove centre error {gce} mm");
     assert!(mpe < 2.5, "MPE {mpe} mm");
+    // to the surface: never more than to its nearest sample
+    let mpe_surface = metric(&out, "registration.truth_mpe_surface");
+    assert!(
+        mpe_surface <= mpe + 1e-12,
+        "MPE to the surface {mpe_surface} mm"
+    );
     assert!(
         mpe < metric(&out, "coarse.truth_mpe"),
         "fine registration did not improve on the coarse MPE"

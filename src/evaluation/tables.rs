@@ -145,7 +145,9 @@ pub fn tables_markdown(rows: &[ResultRow], heading: &str) -> String {
         out,
         "{} cases; mean ± sample sd over the cases each method finished. \
          Bold: best mean of the row. MPE, AE, MGE, GCE as in the paper (section 3.2); \
-         see docs/evaluation.md for the exact definitions and the Dice.\n",
+         MPE to the surface: the same distance to the moved truth surface rather than \
+         to its nearest sample; see docs/evaluation.md for the exact definitions \
+         and the Dice.\n",
         cases.len()
     );
     let has = |coarse: bool| rows.iter().any(|r| r.coarse == coarse);

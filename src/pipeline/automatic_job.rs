@@ -179,6 +179,7 @@ impl MethodSummary {
         }
         if let Some(t) = &self.truth {
             push("truth_mpe", t.mpe_mm, "mm");
+            push("truth_mpe_surface", t.mpe_surface_mm, "mm");
             push("truth_ae", t.ae_deg, "deg");
             push("truth_mge", t.mge_mm, "mm");
             push("truth_gce", t.gce_mm, "mm");
@@ -500,6 +501,7 @@ pub(super) fn run(
         let m = automatic::truth_metrics(truth, source, &coarse_only)?;
         for (name, value, unit) in [
             ("coarse.truth_mpe", m.mpe_mm, "mm"),
+            ("coarse.truth_mpe_surface", m.mpe_surface_mm, "mm"),
             ("coarse.truth_ae", m.ae_deg, "deg"),
             ("coarse.truth_mge", m.mge_mm, "mm"),
             ("coarse.truth_gce", m.gce_mm, "mm"),

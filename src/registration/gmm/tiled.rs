@@ -14,8 +14,8 @@
 //! component) gets the full exact row.
 
 use super::{
-    denominator_terms, exp_nonpositive_fused, lane_sum, wide_vector_dispatch, GaussianMixture,
-    RegistrationError, Responsibilities,
+    denominator_terms, exp_nonpositive_fused, lane_sum, merge_partials, wide_vector_dispatch,
+    GaussianMixture, Partial, RegistrationError, Responsibilities,
 };
 use crate::cancel::CancelFlag;
 use nalgebra::{Point3, Vector3};
@@ -143,16 +143,6 @@ impl Gathered {
     }
 }
 
-/// One task's sums: `P1`/`PX` over all components, `Pt1` of its targets.
-struct TaskSums {
-    p1: Vec<f64>,
-    px: [Vec<f64>; 3],
-    /// (target index, `Pt1` entry).
-    pt1: Vec<(u32, f64)>,
-    sum_log: f64,
-    pairs: u64,
-}
-
 /// What one row of kernels gives its target.
 struct RowResult {
     /// `Σₘ kₘ`, weighted.
@@ -260,19 +250,14 @@ impl GaussianMixture<'_> {
             all.push(c, weight(j), j as u32);
         }
         let tasks: Vec<usize> = (0..target_tiles.len()).step_by(TILES_PER_TASK).collect();
-        let sums: Vec<Result<TaskSums, RegistrationError>> = tasks
+        // each task's Pt1 entries in tile order, which is `target_tiles.order`
+        let sums: Vec<Result<Partial, RegistrationError>> = tasks
             .par_iter()
             .map(|&first| {
                 if cancel.is_cancelled() {
                     return Err(RegistrationError::Cancelled);
                 }
-                let mut sums = TaskSums {
-                    p1: vec![0.0; m],
-                    px: [vec![0.0; m], vec![0.0; m], vec![0.0; m]],
-                    pt1: Vec::new(),
-                    sum_log: 0.0,
-                    pairs: 0,
-                };
+                let mut sums = Partial::new(m, TILES_PER_TASK * TILE_POINTS);
                 let mut near = Gathered::default();
                 let mut acc: [Vec<f64>; 4] = Default::default();
                 let mut row = Vec::new();
@@ -311,7 +296,7 @@ impl GaussianMixture<'_> {
                             &mut acc
                         };
                         accumulate_row(&row, inv, x, target);
-                        sums.pt1.push((n, result.sum * inv));
+                        sums.pt1.push(result.sum * inv);
                         sums.sum_log += log;
                         sums.pairs += pairs as u64;
                     }
@@ -335,29 +320,12 @@ impl GaussianMixture<'_> {
                 Ok(sums)
             })
             .collect();
-        let mut out = Responsibilities {
-            p1: vec![0.0; m],
-            pt1: vec![0.0; targets.len()],
-            px: vec![Vector3::zeros(); m],
-            total: 0.0,
-            sum_log_denominator: 0.0,
-            pairs_evaluated: 0,
-        };
-        for task in sums {
-            let task = task?;
-            for (acc, v) in out.p1.iter_mut().zip(&task.p1) {
-                *acc += v;
-            }
-            for (j, acc) in out.px.iter_mut().enumerate() {
-                *acc += Vector3::new(task.px[0][j], task.px[1][j], task.px[2][j]);
-            }
-            for (n, v) in task.pt1 {
-                out.pt1[n as usize] = v;
-            }
-            out.sum_log_denominator += task.sum_log;
-            out.pairs_evaluated += task.pairs;
+        let mut out = merge_partials(m, targets.len(), sums)?;
+        let mut pt1 = vec![0.0; targets.len()];
+        for (&n, &v) in target_tiles.order.iter().zip(&out.pt1) {
+            pt1[n as usize] = v;
         }
-        out.total = out.pt1.iter().sum();
+        out.pt1 = pt1;
         Ok(out)
     }
 }
