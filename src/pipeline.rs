@@ -207,7 +207,7 @@ impl Method {
     }
 }
 
-pub use automatic::COARSE_BCPD_GAMMA;
+pub use automatic::{COARSE_BCPD_GAMMA, COARSE_BCPD_LAMBDA};
 
 /// Builds the method `name`; `params` are the fine method's parameters (the
 /// main method gets the job's `params`, compared methods their defaults).
@@ -244,14 +244,14 @@ fn resolve_method(
         }
         automatic => {
             let params = params.cloned().unwrap_or_default();
-            let gamma_given = params.contains_key("gamma");
+            let given = |name: &str| params.contains_key(name);
             crate::registration::Method::from_name(
                 automatic,
-                Some(serde_json::Value::Object(params)),
+                Some(serde_json::Value::Object(params.clone())),
             )
             .map(|m| {
-                if options.coarse_registration && !gamma_given {
-                    automatic::method_after_coarse(m)
+                if options.coarse_registration {
+                    automatic::method_after_coarse(m, &given)
                 } else {
                     m
                 }
@@ -262,7 +262,7 @@ fn resolve_method(
     }
 }
 
-/// A compared automatic method with its defaults (and the coarse-stage γ of BCPD++).
+/// A compared automatic method with its defaults (and the coarse-stage γ and λ of BCPD++).
 fn compared_method(
     name: &str,
     options: &FusionOptions,
@@ -1005,6 +1005,27 @@ mod tests {
             .to_string()
             .contains("coarse_registration"));
         assert!(needs_models(&options("ffd")) && !needs_models(&options("manual")));
+    }
+
+    /// After the coarse stage BCPD++ takes γ = 1 and λ = 2·10⁴ unless the job
+    /// sets them; without the coarse stage it keeps the paper's γ = 10, λ = 50.
+    #[test]
+    fn bcpd_after_coarse_takes_the_coarse_defaults_the_job_does_not_set() {
+        let bcpd = |o: &FusionOptions| match resolve_method("bcpd++", o, Some(&o.params)) {
+            Ok(Method::Automatic(crate::registration::Method::BcpdPlusPlus(p))) => {
+                (p.gamma, p.lambda)
+            }
+            other => panic!("{other:?}"),
+        };
+        let mut o = options("bcpd++");
+        assert_eq!(bcpd(&o), (COARSE_BCPD_GAMMA, COARSE_BCPD_LAMBDA));
+        o.params.insert("lambda".into(), 50.into());
+        assert_eq!(bcpd(&o), (COARSE_BCPD_GAMMA, 50.0));
+        o.params.insert("gamma".into(), 3.into());
+        assert_eq!(bcpd(&o), (3.0, 50.0));
+        let mut o = options("bcpd++");
+        o.coarse_registration = false;
+        assert_eq!(bcpd(&o), (10.0, 50.0));
     }
 
     #[test]

@@ -123,6 +123,31 @@ pub fn parse_methods_with_params(spec: &str, params: Option<&str>) -> Result<Vec
         .collect()
 }
 
+/// Per method named in `--method-params`, the names of the parameters it sets.
+///
+/// # Errors
+/// As [`parse_methods_with_params`] for text that is not a JSON object of objects.
+pub fn given_method_params(
+    params: Option<&str>,
+) -> Result<std::collections::HashMap<String, Vec<String>>> {
+    let Some(params) = params else {
+        return Ok(Default::default());
+    };
+    let serde_json::Value::Object(map) = json_argument(params, "--method-params")? else {
+        bail!("--method-params must be a JSON object from method name to parameters");
+    };
+    Ok(map
+        .into_iter()
+        .map(|(method, p)| {
+            let names = p
+                .as_object()
+                .map(|o| o.keys().cloned().collect())
+                .unwrap_or_default();
+            (method, names)
+        })
+        .collect())
+}
+
 /// Parses `--methods`.
 ///
 /// # Errors
@@ -211,6 +236,7 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
         bail!("--cohort DIR is required");
     };
     let methods = parse_methods_with_params(&args.methods, args.method_params.as_deref())?;
+    let given_params = given_method_params(args.method_params.as_deref())?;
     let mut cases = list_cases(cohort)?;
     if let Some(limit) = args.limit {
         cases.truncate(limit.max(1));
@@ -220,6 +246,7 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
         with_coarse: !args.no_coarse,
         without_coarse: !args.coarse_only,
         dice: !args.no_dice,
+        given_params,
         ..EvaluationSettings::default()
     };
     let threads = args.threads.max(1);

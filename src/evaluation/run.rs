@@ -32,6 +32,9 @@ pub struct EvaluationSettings {
     pub landmarks: LandmarkStageParams,
     /// Compute the Dice of the resampled SPECT myocardium (the slowest figure).
     pub dice: bool,
+    /// Per method name, the parameters the user set (`--method-params`):
+    /// the coarse-stage defaults of [`method_after_coarse`] leave those alone.
+    pub given_params: std::collections::HashMap<String, Vec<String>>,
 }
 
 impl Default for EvaluationSettings {
@@ -46,6 +49,7 @@ impl Default for EvaluationSettings {
             surface: SurfaceOptions::default(),
             landmarks: landmark_params(None).unwrap_or_default(),
             dice: true,
+            given_params: Default::default(),
         }
     }
 }
@@ -110,11 +114,15 @@ fn failed_rows(
 }
 
 /// The method as the service runs it in this setting: after the coarse stage
-/// BCPD++ starts with γ = [`crate::pipeline::COARSE_BCPD_GAMMA`] (the paper's γ = 10 can leave
-/// the coarse basin), as `pipeline` does when a job does not set γ.
-fn for_setting(method: &Method, coarse: bool) -> Method {
+/// BCPD++ takes γ = [`crate::pipeline::COARSE_BCPD_GAMMA`] (the paper's γ = 10 can
+/// leave the coarse basin) and λ = [`crate::pipeline::COARSE_BCPD_LAMBDA`] unless
+/// the user set them, as `pipeline` does for a job.
+fn for_setting(method: &Method, coarse: bool, settings: &EvaluationSettings) -> Method {
     if coarse {
-        method_after_coarse(method.clone())
+        let given = settings.given_params.get(method.name());
+        method_after_coarse(method.clone(), &|name| {
+            given.is_some_and(|g| g.iter().any(|n| n == name))
+        })
     } else {
         method.clone()
     }
@@ -175,7 +183,7 @@ pub fn evaluate_case(
                 (Similarity::identity(), None)
             };
             let source = fine_source(&segmented, stage_ok);
-            let method = for_setting(method, coarse);
+            let method = for_setting(method, coarse, settings);
             let t = Instant::now();
             let fine = register_fine(&method, &initial, source, &target, cancel);
             row.fine_s = Some(t.elapsed().as_secs_f64());

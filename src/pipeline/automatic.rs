@@ -245,15 +245,31 @@ pub fn landmarks_and_coarse(
 /// job does not set one.
 pub const COARSE_BCPD_GAMMA: f64 = 1.0;
 
+/// BCPD++'s λ (stiffness of the displacement field) when it follows the
+/// coarse stage and the job does not set one. The paper's λ = 50 lets the
+/// field slide the SPECT surface along the CTA one, away from the coarse
+/// stage's landmark alignment; λ = 2·10⁴ was chosen on a separate 16-phantom
+/// tuning cohort (seed 3: AE 6.05 / 4.49 / 3.94 / 3.40° for λ = 50 / 1000 /
+/// 5000 / 20000, docs/evaluation.md) and, on the 60-case evaluation cohort,
+/// brings AE from 6.1° to 4.0° and MGE from 4.7 to 3.8 mm.
+pub const COARSE_BCPD_LAMBDA: f64 = 20_000.0;
+
 /// The fine method as run after the coarse stage: BCPD++ starts with
 /// γ = [`COARSE_BCPD_GAMMA`], because it starts near the answer and the
 /// paper's γ = 10 inflates σ² so far that the similarity can leave the coarse
-/// basin (a 148° apex flip measured on phantom case 3/0). Other methods are
-/// unchanged. Callers that let a user set γ apply this only when γ was not set.
-pub fn method_after_coarse(method: Method) -> Method {
+/// basin (a 148° apex flip measured on phantom case 3/0), and keeps its field
+/// stiff with λ = [`COARSE_BCPD_LAMBDA`]. Each applies only where `given`
+/// (the names of the parameters the caller set) does not name it. Other
+/// methods are unchanged.
+pub fn method_after_coarse(method: Method, given: &dyn Fn(&str) -> bool) -> Method {
     match method {
         Method::BcpdPlusPlus(mut p) => {
-            p.gamma = COARSE_BCPD_GAMMA;
+            if !given("gamma") {
+                p.gamma = COARSE_BCPD_GAMMA;
+            }
+            if !given("lambda") {
+                p.lambda = COARSE_BCPD_LAMBDA;
+            }
             Method::BcpdPlusPlus(p)
         }
         other => other,
