@@ -243,12 +243,7 @@ impl GaussianMixture<'_> {
         let tree = match mode {
             EStepMode::Exact => None,
             EStepMode::Truncated { epsilon } => {
-                if !(epsilon > 0.0 && epsilon < 1.0) {
-                    return Err(RegistrationError::InvalidParameter {
-                        name: "kdtree_epsilon",
-                        reason: "must lie in (0, 1)".into(),
-                    });
-                }
+                check_epsilon(epsilon)?;
                 let tree = KdTree::new(self.centres).map_err(|e| {
                     RegistrationError::Numerical(format!("k-d tree over components: {e}"))
                 })?;
@@ -451,12 +446,7 @@ impl GaussianMixture<'_> {
         cancel: &CancelFlag,
     ) -> Result<Responsibilities, RegistrationError> {
         self.check(targets)?;
-        if !(epsilon > 0.0 && epsilon < 1.0) {
-            return Err(RegistrationError::InvalidParameter {
-                name: "kdtree_epsilon",
-                reason: "must lie in (0, 1)".into(),
-            });
-        }
+        check_epsilon(epsilon)?;
         let m = self.centres.len();
         let weights = match self.weights {
             Some(w) => w.to_vec(),
@@ -1084,6 +1074,18 @@ fn merge_partials(
     }
     out.total = out.pt1.iter().sum();
     Ok(out)
+}
+
+/// The truncation's relative kernel threshold ε must lie in (0, 1).
+fn check_epsilon(epsilon: f64) -> Result<(), RegistrationError> {
+    if epsilon > 0.0 && epsilon < 1.0 {
+        Ok(())
+    } else {
+        Err(RegistrationError::InvalidParameter {
+            name: "kdtree_epsilon",
+            reason: "must lie in (0, 1)".into(),
+        })
+    }
 }
 
 /// `1/den` and `ln den`, with a zero denominator (every kernel underflowed

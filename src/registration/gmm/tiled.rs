@@ -14,8 +14,8 @@
 //! component) gets the full exact row.
 
 use super::{
-    denominator_terms, exp_nonpositive_fused, lane_sum, merge_partials, wide_vector_dispatch,
-    GaussianMixture, Partial, RegistrationError, Responsibilities,
+    check_epsilon, denominator_terms, exp_nonpositive_fused, lane_sum, merge_partials,
+    wide_vector_dispatch, GaussianMixture, Partial, RegistrationError, Responsibilities,
 };
 use crate::cancel::CancelFlag;
 use nalgebra::{Point3, Vector3};
@@ -225,12 +225,7 @@ impl GaussianMixture<'_> {
         cancel: &CancelFlag,
     ) -> Result<Responsibilities, RegistrationError> {
         self.check(targets)?;
-        if !(epsilon > 0.0 && epsilon < 1.0) {
-            return Err(RegistrationError::InvalidParameter {
-                name: "kdtree_epsilon",
-                reason: "must lie in (0, 1)".into(),
-            });
-        }
+        check_epsilon(epsilon)?;
         let m = self.centres.len();
         if target_tiles.order.len() != targets.len() || component_tiles.order.len() != m {
             return Err(RegistrationError::InvalidParameter {
