@@ -690,7 +690,7 @@ const PAIR_CACHE_SKIN: f64 = 0.3;
 /// Lists are narrowed once the truncation radius falls below this fraction
 /// of their reach (just built, it is `1 / (1 + skin)` ≈ 0.77). On a surface
 /// the candidates per pair go as `(reach / r)²`, so this bounds them by
-/// ≈ 2.2 where EM's σ creeps down over its last tens of iterations; cheap
+/// (1/0.7)² ≈ 2 where EM's σ creeps down over its last tens of iterations; cheap
 /// narrowing is what lets the bound be this tight.
 const PAIR_CACHE_NARROW_AT: f64 = 0.7;
 
