@@ -4,7 +4,7 @@
 
 use super::case::list_cases;
 use super::results::{from_csv, ResultRow};
-use super::run::{evaluate_cohort, CaseOutcome, EvaluationSettings};
+use super::run::{evaluate_cohort, CaseOutcome, EvaluationSettings, GivenParams};
 use super::tables::display_name;
 use super::write_outputs;
 use crate::registration::cli::json_argument;
@@ -95,15 +95,20 @@ pub struct TablesArgs {
 }
 
 /// Parses `--methods` with the parameters of `--method-params` (JSON text,
-/// or `@FILE`): every key must be one of the methods asked for.
+/// or `@FILE`): every key must be one of the methods asked for. Also returns,
+/// per method, the names of the parameters given (the coarse-stage defaults
+/// leave those alone).
 ///
 /// # Errors
 /// As [`parse_methods`]; unreadable or malformed parameters, or parameters
 /// for a method not asked for.
-pub fn parse_methods_with_params(spec: &str, params: Option<&str>) -> Result<Vec<Method>> {
+pub fn parse_methods_with_params(
+    spec: &str,
+    params: Option<&str>,
+) -> Result<(Vec<Method>, GivenParams)> {
     let methods = parse_methods(spec)?;
     let Some(params) = params else {
-        return Ok(methods);
+        return Ok((methods, GivenParams::new()));
     };
     let serde_json::Value::Object(map) = json_argument(params, "--method-params")? else {
         bail!("--method-params must be a JSON object from method name to parameters");
@@ -113,30 +118,16 @@ pub fn parse_methods_with_params(spec: &str, params: Option<&str>) -> Result<Vec
             bail!("--method-params names {key:?}, which is not among --methods");
         }
     }
-    methods
+    let methods = methods
         .into_iter()
         .map(|m| match map.get(m.name()) {
             Some(p) => Method::from_name(m.name(), Some(p.clone()))
                 .with_context(|| format!("--method-params for {}", m.name())),
             None => Ok(m),
         })
-        .collect()
-}
-
-/// Per method named in `--method-params`, the names of the parameters it sets.
-///
-/// # Errors
-/// As [`parse_methods_with_params`] for text that is not a JSON object of objects.
-pub fn given_method_params(
-    params: Option<&str>,
-) -> Result<std::collections::HashMap<String, Vec<String>>> {
-    let Some(params) = params else {
-        return Ok(Default::default());
-    };
-    let serde_json::Value::Object(map) = json_argument(params, "--method-params")? else {
-        bail!("--method-params must be a JSON object from method name to parameters");
-    };
-    Ok(map
+        .collect::<Result<Vec<Method>>>()?;
+    // from_name has accepted each value, so each is an object
+    let given = map
         .into_iter()
         .map(|(method, p)| {
             let names = p
@@ -145,7 +136,8 @@ pub fn given_method_params(
                 .unwrap_or_default();
             (method, names)
         })
-        .collect())
+        .collect();
+    Ok((methods, given))
 }
 
 /// Parses `--methods`.
@@ -235,8 +227,8 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
     let Some(cohort) = &args.cohort else {
         bail!("--cohort DIR is required");
     };
-    let methods = parse_methods_with_params(&args.methods, args.method_params.as_deref())?;
-    let given_params = given_method_params(args.method_params.as_deref())?;
+    let (methods, given_params) =
+        parse_methods_with_params(&args.methods, args.method_params.as_deref())?;
     let mut cases = list_cases(cohort)?;
     if let Some(limit) = args.limit {
         cases.truncate(limit.max(1));
@@ -364,11 +356,13 @@ mod tests {
 
     #[test]
     fn method_params_apply_to_the_named_methods_only() {
-        let methods =
+        let (methods, given) =
             parse_methods_with_params("icp,bcpd++", Some(r#"{"bcpd++": {"lambda": 200.0}}"#))
                 .unwrap();
         assert_eq!(methods[0], Method::from_name("icp", None).unwrap());
         assert_eq!(methods[1].params_json()["lambda"], 200.0);
+        assert_eq!(given.len(), 1);
+        assert_eq!(given["bcpd++"], ["lambda"]);
         // a method not asked for, an unknown parameter, not an object: refused
         assert!(parse_methods_with_params("icp", Some(r#"{"bcpd++": {}}"#)).is_err());
         assert!(parse_methods_with_params("icp", Some(r#"{"icp": {"nope": 1}}"#)).is_err());

@@ -33,7 +33,7 @@ pub mod tables;
 
 pub use case::{list_cases, CaseData, CohortCase};
 pub use results::{from_csv, to_csv, Metric, ResultRow};
-pub use run::{evaluate_cohort, EvaluationSettings};
+pub use run::{evaluate_cohort, EvaluationSettings, GivenParams};
 
 use std::path::{Path, PathBuf};
 

@@ -17,6 +17,9 @@ use rayon::prelude::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
+/// Per method name, the names of the parameters the user gave it.
+pub type GivenParams = std::collections::HashMap<String, Vec<String>>;
+
 /// What to run on each case.
 #[derive(Debug, Clone)]
 pub struct EvaluationSettings {
@@ -34,7 +37,7 @@ pub struct EvaluationSettings {
     pub dice: bool,
     /// Per method name, the parameters the user set (`--method-params`):
     /// the coarse-stage defaults of [`method_after_coarse`] leave those alone.
-    pub given_params: std::collections::HashMap<String, Vec<String>>,
+    pub given_params: GivenParams,
 }
 
 impl Default for EvaluationSettings {
