@@ -17,7 +17,7 @@
 //!   registered SPECT cloud to the CTA cloud) and the coarse stage's landmark
 //!   residual.
 
-use crate::pointcloud::{centroid, KdTree};
+use crate::pointcloud::{centroid, KdTree, Pca};
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -134,17 +134,11 @@ fn distance_to_patch(x: &Point3<f64>, patch: &[Point3<f64>]) -> Option<f64> {
     if patch.len() < 6 {
         return None;
     }
-    let centre = centroid(patch)?;
-    let mut scatter = nalgebra::Matrix3::zeros();
-    for p in patch {
-        let d = p - centre;
-        scatter += d * d.transpose();
-    }
-    let eigen = nalgebra::SymmetricEigen::new(scatter);
-    let mut order = [0usize, 1, 2];
-    order.sort_by(|&a, &b| eigen.eigenvalues[a].total_cmp(&eigen.eigenvalues[b]));
-    let axis = |k: usize| -> Vector3<f64> { eigen.eigenvectors.column(order[k]).into() };
-    let (normal, u, v) = (axis(0), axis(2), axis(1));
+    // principal axes: the two largest span the tangent plane
+    let pca = Pca::of(patch)?;
+    let centre = pca.mean;
+    let axis = |k: usize| -> Vector3<f64> { pca.axes.column(k).into() };
+    let (u, v, normal) = (axis(0), axis(1), axis(2));
     let local = |p: &Point3<f64>| {
         let d = p - centre;
         (u.dot(&d), v.dot(&d), normal.dot(&d))
