@@ -652,19 +652,29 @@ wide_vector_dispatch!(
 /// The smallest value (+∞ for none), in four lanes so it vectorises.
 #[inline(always)]
 fn lane_min(values: &[f64]) -> f64 {
-    let mut lanes = [f64::INFINITY; 4];
+    lane_extreme(values, f64::INFINITY, |v, best| v < best)
+}
+
+/// The largest value (−∞ for none), as [`lane_min`].
+#[inline(always)]
+pub(crate) fn lane_max(values: &[f64]) -> f64 {
+    lane_extreme(values, f64::NEG_INFINITY, |v, best| v > best)
+}
+
+/// The value `better` than every other (`start` for none), kept in four
+/// lanes: a select per lane vectorises where a running `min`/`max` does not.
+#[inline(always)]
+fn lane_extreme(values: &[f64], start: f64, better: impl Fn(f64, f64) -> bool) -> f64 {
+    let pick = |best: f64, v: f64| if better(v, best) { v } else { best };
+    let mut lanes = [start; 4];
     let chunks = values.chunks_exact(4);
-    let tail = chunks
-        .remainder()
-        .iter()
-        .copied()
-        .fold(f64::INFINITY, f64::min);
+    let tail = chunks.remainder().iter().copied().fold(start, pick);
     for chunk in chunks {
         for (lane, &v) in lanes.iter_mut().zip(chunk) {
-            *lane = if v < *lane { v } else { *lane };
+            *lane = pick(*lane, v);
         }
     }
-    lanes.iter().copied().fold(tail, f64::min)
+    lanes.iter().copied().fold(tail, pick)
 }
 
 /// Candidate component lists per target, kept between truncated E-steps.
@@ -793,7 +803,7 @@ impl CandidateLists {
                 let mut scratch = Vec::new();
                 for x in block {
                     let before = found.len();
-                    grid.within(x, reach, &mut found, &mut scratch);
+                    grid.within(x, &mut found, &mut scratch);
                     // u32: far more entries than any list here
                     lens.push((found.len() - before) as u32);
                 }
@@ -897,6 +907,8 @@ impl ListBlock<'_> {
 /// visits ≈ 9/π times the pairs kept, but at a fraction of a k-d tree
 /// query's cost per pair (≈ 22 ns per listed pair through the tree).
 struct ComponentGrid {
+    /// The radius lists are built for.
+    reach: f64,
     origin: Vector3<f64>,
     inv_cell: f64,
     dims: [usize; 3],
@@ -931,7 +943,7 @@ impl ComponentGrid {
         }
         let max_cells = (GRID_CELLS_PER_COMPONENT * centres.len()).max(64) as f64;
         let mut cell = reach;
-        // grow the cell until the grid fits (8 tries double it 256-fold)
+        // widen the cells until the grid fits (each step cuts the cells ≈ 3.4×)
         let cells_along = |cell: f64| extent.map(|e| (e / cell).floor() + 1.0);
         while cells_along(cell).product() > max_cells {
             cell *= 1.5;
@@ -963,6 +975,7 @@ impl ComponentGrid {
         let sorted =
             [0, 1, 2].map(|axis| order.iter().map(|&j| centres[j as usize][axis]).collect());
         Ok(ComponentGrid {
+            reach,
             origin: lo,
             inv_cell,
             dims,
@@ -972,9 +985,10 @@ impl ComponentGrid {
         })
     }
 
-    /// Appends to `found` every component within `reach` of `x` (`reach`
-    /// no more than the grid was built for); `distance2` is scratch.
-    fn within(&self, x: &Point3<f64>, reach: f64, found: &mut Vec<u32>, distance2: &mut Vec<f64>) {
+    /// Appends to `found` every component within the grid's reach of `x`;
+    /// `distance2` is scratch.
+    fn within(&self, x: &Point3<f64>, found: &mut Vec<u32>, distance2: &mut Vec<f64>) {
+        let reach = self.reach;
         let reach2 = reach * reach;
         // the cells overlapping [x − reach, x + reach] on each axis
         let mut range = [(0usize, 0usize); 3];

@@ -14,7 +14,7 @@
 //! component) gets the full exact row.
 
 use super::{
-    check_epsilon, denominator_terms, exp_nonpositive_fused, lane_sum, merge_partials,
+    check_epsilon, denominator_terms, exp_nonpositive_fused, lane_max, lane_sum, merge_partials,
     wide_vector_dispatch, GaussianMixture, Partial, RegistrationError, Responsibilities,
 };
 use crate::cancel::CancelFlag;
@@ -159,19 +159,7 @@ wide_vector_dispatch!(
             let (dx, dy, dz) = (x.x - cx, x.y - cy, x.z - cz);
             *k = exp_nonpositive_fused(-(dx * dx + dy * dy + dz * dz) * g);
         }
-        let mut lanes = [0.0f64; 4];
-        for chunk in row.chunks_exact(4) {
-            for (lane, &v) in lanes.iter_mut().zip(chunk) {
-                *lane = if v > *lane { v } else { *lane };
-            }
-        }
-        let tail = row
-            .chunks_exact(4)
-            .remainder()
-            .iter()
-            .copied()
-            .fold(0.0, f64::max);
-        let peak = lanes.iter().copied().fold(tail, f64::max);
+        let peak = lane_max(row);
         for (k, &a) in row.iter_mut().zip(&c.a) {
             *k *= a;
         }
@@ -183,8 +171,9 @@ wide_vector_dispatch!(
 );
 
 wide_vector_dispatch!(
-    /// `acc += p · (1, x)` with `p = row · inv`, per gathered component.
-    fn accumulate_row(row: &[f64], inv: f64, x: &Point3<f64>, acc: &mut [Vec<f64>; 4]) {
+    /// `acc += p · (1, x)` with `p = row · inv`, per component of the row
+    /// (`acc` = `P1` and `PX` by coordinate).
+    fn accumulate_row(row: &[f64], inv: f64, x: &Point3<f64>, acc: [&mut [f64]; 4]) {
         let [p1, px, py, pz] = acc;
         for ((((s, sx), sy), sz), &k) in p1
             .iter_mut()
@@ -256,8 +245,6 @@ impl GaussianMixture<'_> {
                 let mut near = Gathered::default();
                 let mut acc: [Vec<f64>; 4] = Default::default();
                 let mut row = Vec::new();
-                let mut full = [vec![0.0; m], vec![0.0; m], vec![0.0; m], vec![0.0; m]];
-                let mut full_used = false;
                 let last = (first + TILES_PER_TASK).min(target_tiles.len());
                 for (t, target_box) in target_boxes.iter().enumerate().take(last).skip(first) {
                     near.clear();
@@ -284,11 +271,14 @@ impl GaussianMixture<'_> {
                             pairs = m;
                         }
                         let (inv, log) = denominator_terms(result.sum + self.outlier);
+                        // a full row is over every component in index order:
+                        // straight into the task's sums
                         let target = if isolated {
-                            full_used = true;
-                            &mut full
+                            let [px, py, pz] = &mut sums.px;
+                            [&mut sums.p1[..], px, py, pz]
                         } else {
-                            &mut acc
+                            let [p1, px, py, pz] = &mut acc;
+                            [&mut p1[..], px, py, pz]
                         };
                         accumulate_row(&row, inv, x, target);
                         sums.pt1.push(result.sum * inv);
@@ -301,15 +291,6 @@ impl GaussianMixture<'_> {
                         sums.px[0][j] += acc[1][k];
                         sums.px[1][j] += acc[2][k];
                         sums.px[2][j] += acc[3][k];
-                    }
-                }
-                if full_used {
-                    let [p1, px, py, pz] = &full;
-                    for j in 0..m {
-                        sums.p1[j] += p1[j];
-                        sums.px[0][j] += px[j];
-                        sums.px[1][j] += py[j];
-                        sums.px[2][j] += pz[j];
                     }
                 }
                 Ok(sums)
