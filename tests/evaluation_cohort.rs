@@ -98,6 +98,11 @@ fn eval_on_three_small_phantoms_writes_results_tables_and_plots_with_finite_metr
     let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
     println!("{tables}");
     assert!(tables.contains("## Table 1") && tables.contains("## Table 2"));
+    // the tables say which cohort, family and seed they come from
+    assert!(
+        tables.contains("Purpose: evaluation. Family: basic; cohort base seed: 5;"),
+        "{tables}"
+    );
     assert!(tables.contains("| ICP | CPD_Rigid |"), "{tables}");
     for m in Metric::ALL {
         let png = std::fs::read(out.join(format!("box_{}.png", m.file_stem()))).unwrap();
@@ -112,5 +117,72 @@ fn eval_on_three_small_phantoms_writes_results_tables_and_plots_with_finite_metr
             median(&without)
         );
         assert_eq!((with.len(), without.len()), (3, 3));
+    }
+}
+
+/// Regression (issue 15): `phantom cohort --seed 1` shares its per-case seeds
+/// with the U-Nets' training cohort, and 20 of the 60 evaluation cases were
+/// training patients. `eval` and `eval segmentation` now refuse such cohorts
+/// before any work, naming the case.
+#[test]
+fn eval_refuses_a_cohort_holding_the_models_training_patients() {
+    let dir = tempfile::tempdir().unwrap();
+    let cohort = dir.path().join("cohort");
+    let gen = cardiofuse()
+        .args([
+            "phantom", "cohort", "--count", "1", "--seed", "1", "--preset", "small",
+        ])
+        .args(["--format", "nifti", "--out"])
+        .arg(&cohort)
+        .output()
+        .unwrap();
+    assert!(
+        gen.status.success(),
+        "{}",
+        String::from_utf8_lossy(&gen.stderr)
+    );
+    let run = cardiofuse()
+        .arg("eval")
+        .arg("--cohort")
+        .arg(&cohort)
+        .args(["--methods", "icp", "--out"])
+        .arg(dir.path().join("out"))
+        .arg("--cta-card")
+        .arg(model_dir().join("cta_unet.json"))
+        .arg("--spect-card")
+        .arg(model_dir().join("spect_unet.json"))
+        // no ONNX Runtime needed: the check comes first
+        .env("ORT_DYLIB_PATH", dir.path().join("no-such-library.so"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("cannot be used for evaluation")
+            && stderr.contains("case_000")
+            && stderr.contains("training set of model cta-lv-rv-unet"),
+        "{stderr}"
+    );
+    assert!(!dir.path().join("out").exists(), "nothing written");
+    for args in [
+        vec!["--cohort".to_string(), cohort.display().to_string()],
+        [
+            "--preset", "small", "--seed", "1", "--first", "19", "--count", "1",
+        ]
+        .map(String::from)
+        .to_vec(),
+    ] {
+        let seg = cardiofuse()
+            .args(["eval", "segmentation"])
+            .args(&args)
+            .env("ORT_DYLIB_PATH", dir.path().join("no-such-library.so"))
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&seg.stderr);
+        assert!(!seg.status.success(), "{stderr}");
+        assert!(
+            stderr.contains("training set of model"),
+            "{args:?}: {stderr}"
+        );
     }
 }

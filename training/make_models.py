@@ -35,6 +35,23 @@ def ort_dylib():
     return libs[0]
 
 
+_U64 = (1 << 64) - 1
+
+
+def _mix(z):
+    """SplitMix64 finaliser, as src/phantom/rng.rs `mix`."""
+    z = (z + 0x9E3779B97F4A7C15) & _U64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _U64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _U64
+    return z ^ (z >> 31)
+
+
+def cohort_case_seed(base_seed, index):
+    """Seed of case `index` of a cohort, as src/phantom/rng.rs `cohort_case_seed` (a Rust test
+    checks the committed cards' `case_seeds` against it)."""
+    return _mix(base_seed ^ _mix((index * 0x2545F4914F6CDD1D) & _U64))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--train-cases", type=int, default=24)
@@ -59,8 +76,10 @@ def main():
         run([exe, "segmentation", "dataset", "--preset", "small", "--seed", args.train_seed,
              "--count", args.train_cases, "--out", args.data])
         provenance = json.dumps({
-            "data": {"generator": "cardiofuse phantom (preset small)", "cohort_seed": args.train_seed,
-                     "cases": args.train_cases,
+            "data": {"generator": "cardiofuse phantom (preset small)", "family": "basic",
+                     "cohort_seed": args.train_seed, "cases": args.train_cases,
+                     # every training patient, so `cardiofuse eval` can refuse cohorts that share one
+                     "case_seeds": [cohort_case_seed(args.train_seed, i) for i in range(args.train_cases)],
                      "command": f"cardiofuse segmentation dataset --preset small --seed {args.train_seed} "
                                 f"--count {args.train_cases}"},
             "command": "training/.venv/bin/python training/make_models.py " + " ".join(sys.argv[1:]),

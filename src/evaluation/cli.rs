@@ -2,17 +2,27 @@
 //! runs the cohort evaluation; `eval segmentation …` measures the U-Nets;
 //! `eval tables --results FILE` redraws the tables and plots from a CSV.
 
-use super::case::list_cases;
+use super::case::{list_cases, CohortCase};
+use super::leakage::{
+    check_cohort, default_registry_path, read_case_patient, CasePatient, CohortRegistry, Patient,
+    Purpose, TrainingSet, DEFAULT_FAMILY,
+};
 use super::results::{from_csv, ResultRow};
 use super::run::{evaluate_cohort, CaseOutcome, EvaluationSettings, GivenParams};
 use super::tables::display_name;
 use super::write_outputs;
+use crate::phantom::cohort_case_seed;
+use crate::phantom::output::files;
 use crate::registration::cli::json_argument;
 use crate::registration::Method;
+use crate::segmentation::card::ModelCard;
 use crate::segmentation::cli::EvalSegmentationArgs;
+use crate::segmentation::cohort::CaseSource;
 use crate::segmentation::{ModelPool, ModelsConfig, OrtRuntime};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
+use std::collections::BTreeSet;
+use std::path::Path;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -81,6 +91,14 @@ pub struct CohortEvalArgs {
     /// SPECT model card.
     #[arg(long, default_value = "models/spect_unet.json")]
     pub spect_card: PathBuf,
+    /// Why this run uses the cohort: `evaluation` (figures to report; refused
+    /// on training or registered tuning patients) or `tuning` (choosing
+    /// parameters; refused on training or registered evaluation patients).
+    #[arg(long, value_enum, default_value_t = Purpose::Evaluation)]
+    pub purpose: Purpose,
+    /// The cohort registry (default: `docs/evaluation/cohorts.json` when it exists).
+    #[arg(long)]
+    pub cohort_registry: Option<PathBuf>,
 }
 
 /// Arguments of `eval tables`.
@@ -233,6 +251,13 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
     if let Some(limit) = args.limit {
         cases.truncate(limit.max(1));
     }
+    let provenance = check_cohort_use(
+        cohort,
+        &cases,
+        &[&args.cta_card, &args.spect_card],
+        args.cohort_registry.as_deref(),
+        args.purpose,
+    )?;
     let settings = EvaluationSettings {
         methods,
         with_coarse: !args.no_coarse,
@@ -270,7 +295,7 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
         progress_line(t, n, total, o)
     });
     let heading = format!(
-        "Cohort evaluation: {} ({} cases, {:.0} s wall on {threads} workers)",
+        "Cohort evaluation: {} ({} cases, {:.0} s wall on {threads} workers)\n\n{provenance}",
         cohort.display(),
         cases.len(),
         t.elapsed().as_secs_f64()
@@ -278,6 +303,138 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
     for path in write_outputs(&rows, &args.out, &heading)? {
         eprintln!("wrote {}", path.display());
     }
+    Ok(())
+}
+
+/// The training patients named by the model cards at `cards`.
+///
+/// # Errors
+/// An unreadable card, or one whose `training.data` is malformed.
+pub fn training_sets(cards: &[&PathBuf]) -> Result<Vec<TrainingSet>> {
+    cards
+        .iter()
+        .map(|path| {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading model card {}", path.display()))?;
+            let card = ModelCard::parse(&text, path)?;
+            TrainingSet::from_card(&card).map_err(anyhow::Error::msg)
+        })
+        .collect()
+}
+
+/// The registry at `given`, else the default one when it exists (`None` when
+/// there is none: only the training-set check can run).
+///
+/// # Errors
+/// A registry that was given but is missing, or one that is malformed.
+pub fn load_registry(given: Option<&Path>) -> Result<Option<(PathBuf, CohortRegistry)>> {
+    let path = match given {
+        Some(p) => p.to_path_buf(),
+        None => match default_registry_path() {
+            Some(p) => p,
+            None => return Ok(None),
+        },
+    };
+    Ok(Some((path.clone(), CohortRegistry::read(&path)?)))
+}
+
+/// Refuses a cohort whose cases are spoken for (see [`check_cohort`]) and
+/// returns the provenance lines for the tables: purpose, family, base seed,
+/// registry entry.
+fn check_cohort_use(
+    cohort: &Path,
+    cases: &[CohortCase],
+    cards: &[&PathBuf],
+    registry: Option<&Path>,
+    purpose: Purpose,
+) -> Result<String> {
+    let patients: Vec<CasePatient> = cases
+        .iter()
+        .map(|c| read_case_patient(&c.name, &c.dir.join(files::TRUTH)))
+        .collect::<Result<_, _>>()?;
+    let training = training_sets(cards)?;
+    let registry = load_registry(registry)?;
+    let empty = CohortRegistry::default();
+    let (registry_path, registry_ref) = match &registry {
+        Some((p, r)) => (Some(p), r),
+        None => (None, &empty),
+    };
+    check_cohort(cohort, &patients, &training, registry_ref, purpose)?;
+    let set: BTreeSet<Patient> = patients.iter().map(|c| c.patient.clone()).collect();
+    let families: BTreeSet<&str> = set.iter().map(|p| p.family.as_str()).collect();
+    let base_seed = std::fs::read_to_string(cohort.join("cohort.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("base_seed").and_then(|s| s.as_u64()));
+    let registered = match (registry_path, registry_ref.find(&set)) {
+        (None, _) => "no cohort registry found: only the training-set check ran".to_string(),
+        (Some(p), Some(c)) => format!("registered in {} as {:?}", p.display(), c.name),
+        (Some(p), None) => format!("not registered in {}", p.display()),
+    };
+    let line = format!(
+        "Purpose: {}. Family: {}; cohort base seed: {}; {} cases; {registered}. \
+         Checked disjoint from the training patients of {} and from every registered {} cohort.",
+        purpose.name(),
+        families.into_iter().collect::<Vec<_>>().join(", "),
+        base_seed.map_or("unknown (no cohort.json)".into(), |s| s.to_string()),
+        patients.len(),
+        training
+            .iter()
+            .map(|t| t.model.as_str())
+            .collect::<Vec<_>>()
+            .join(" and "),
+        match purpose {
+            Purpose::Evaluation => "tuning",
+            Purpose::Tuning => "evaluation",
+        }
+    );
+    eprintln!("{line}");
+    Ok(line)
+}
+
+/// Refuses `eval segmentation` on cases that are a model's training patients
+/// (the held-out figures on the cards must be held out).
+///
+/// # Errors
+/// [`EvaluationError::Leak`](super::EvaluationError::Leak) naming the cases;
+/// unreadable cards or truth files.
+pub fn check_segmentation_cases(source: &CaseSource, cards: &[&PathBuf]) -> Result<()> {
+    let (dir, patients): (PathBuf, Vec<CasePatient>) = match source {
+        CaseSource::Folder(dir) => {
+            let patients = crate::segmentation::dataset::cohort_cases(dir)?
+                .iter()
+                .map(|case| {
+                    let name = case
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_default();
+                    read_case_patient(&name, &case.join(files::TRUTH))
+                })
+                .collect::<Result<_, _>>()?;
+            (dir.clone(), patients)
+        }
+        CaseSource::Generated {
+            seed, first, count, ..
+        } => (
+            PathBuf::from(format!("(generated, base seed {seed})")),
+            (*first..first.saturating_add(*count))
+                .map(|i| CasePatient {
+                    case: format!("case-{i:03}"),
+                    patient: Patient {
+                        family: DEFAULT_FAMILY.to_string(),
+                        seed: cohort_case_seed(*seed, i),
+                    },
+                })
+                .collect(),
+        ),
+    };
+    check_cohort(
+        &dir,
+        &patients,
+        &training_sets(cards)?,
+        &CohortRegistry::default(),
+        Purpose::Evaluation,
+    )?;
     Ok(())
 }
 

@@ -25,6 +25,7 @@
 pub mod case;
 pub mod cli;
 pub mod dice;
+pub mod leakage;
 pub mod plot;
 pub mod results;
 pub mod run;
@@ -86,6 +87,19 @@ pub enum EvaluationError {
         /// 1-based line.
         line: usize,
         /// What is wrong.
+        reason: String,
+    },
+    /// The cohort shares patients with a model's training set or with a
+    /// registered cohort of the opposite purpose; evaluate on a cohort with a
+    /// fresh seed (`cardiofuse phantom cohort --seed S`, then register it in
+    /// `docs/evaluation/cohorts.json`).
+    #[error("cohort {dir} cannot be used for {purpose}: {reason}")]
+    Leak {
+        /// The cohort folder.
+        dir: PathBuf,
+        /// `evaluation` or `tuning`.
+        purpose: &'static str,
+        /// Which cases are spoken for, and by what.
         reason: String,
     },
     /// A box plot could not be drawn.

@@ -121,6 +121,8 @@ pub struct DatasetArgs {
 /// # Errors
 /// Runtime or model loading failures, unreadable cases, unwritable `--out`.
 pub fn run_eval(args: &EvalSegmentationArgs) -> Result<()> {
+    let source = args.cases.source()?;
+    crate::evaluation::cli::check_segmentation_cases(&source, &[&args.cta_card, &args.spect_card])?;
     let config = ModelsConfig {
         ort_dylib_path: args.ort_dylib_path.clone(),
         cta_card: args.cta_card.clone(),
@@ -135,13 +137,9 @@ pub fn run_eval(args: &EvalSegmentationArgs) -> Result<()> {
         runtime.library().display()
     );
     let mut models = Models::load(&runtime, &config)?;
-    let report = evaluate_cohort(
-        &args.cases.source()?,
-        &mut models,
-        &SegmentOptions::default(),
-        |c| {
-            let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
-            eprintln!(
+    let report = evaluate_cohort(&source, &mut models, &SegmentOptions::default(), |c| {
+        let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
+        eprintln!(
                 "{}: CTA {:?} LV dice {} RV dice {} LV surface {} mm ({:.2} s) | SPECT {:?} LV dice {} epicardium {} mm ({:.2} s){}",
                 c.case,
                 c.cta_dims,
@@ -155,8 +153,7 @@ pub fn run_eval(args: &EvalSegmentationArgs) -> Result<()> {
                 c.spect_seconds,
                 c.error.as_ref().map(|e| format!(" ERROR {e}")).unwrap_or_default()
             );
-        },
-    )?;
+    })?;
     let json = serde_json::to_string_pretty(&report)?;
     if let Some(out) = &args.out {
         std::fs::write(out, &json).with_context(|| format!("writing {}", out.display()))?;
