@@ -134,6 +134,8 @@ pub struct Anatomy {
     aorta_root: Point3<f64>,
     aorta_tip: Point3<f64>,
     la_centre: Vector3<f64>,
+    /// The clinical family's liver (also its SPECT liver focus).
+    liver: Option<super::clinical::Focus>,
 }
 
 impl Anatomy {
@@ -150,7 +152,14 @@ impl Anatomy {
         let aorta_tip = aorta_root + aorta_dir * s.aorta_length_mm;
         let la_centre = Vector3::new(-0.35 * a, -0.2 * a, z_base + 0.6 * s.la_semi_axes_mm[2]);
         let bound_radius = c.max(a + s.rv_max_thickness_mm) + s.aorta_length_mm + 25.0;
+        let liver = params.clinical.as_ref().and_then(|cl| {
+            cl.foci
+                .iter()
+                .find(|f| f.kind == super::clinical::FocusKind::Liver)
+                .cloned()
+        });
         let mut anatomy = Anatomy {
+            liver,
             rotation_t: params.placement.heart_rotation.transpose(),
             params,
             epi,
@@ -174,6 +183,11 @@ impl Anatomy {
     /// CT numbers.
     pub fn contrast(&self) -> &CtaContrast {
         &self.params.cta
+    }
+
+    /// Clinical-family parameters (`None` for the basic family).
+    pub fn clinical(&self) -> Option<&super::clinical::ClinicalParams> {
+        self.params.clinical.as_ref()
     }
 
     /// SPECT parameters.
@@ -343,10 +357,13 @@ impl Anatomy {
         );
         d[Tissue::Lung as usize] = left.min(right).max(body + wall);
         // liver dome below the heart, on the patient's right
-        d[Tissue::Liver as usize] = ellipsoid(
-            &(r - Vector3::new(-0.3 * ba, 0.1 * bb, -115.0)),
-            [0.6 * ba, 0.75 * bb, 70.0],
-        );
+        d[Tissue::Liver as usize] = match &self.liver {
+            Some(liver) => liver.signed_distance(x),
+            None => ellipsoid(
+                &(r - Vector3::new(-0.3 * ba, 0.1 * bb, -115.0)),
+                [0.6 * ba, 0.75 * bb, 70.0],
+            ),
+        };
         let spine = elliptic_cylinder(r.x, r.y - 0.62 * bb, [20.0, 17.0]);
         let sternum = elliptic_cylinder(r.x, r.y + bb - wall + 4.0, [14.0, 6.0]);
         d[Tissue::Bone as usize] = spine.min(sternum);

@@ -1,7 +1,7 @@
 //! `cardiofuse phantom …`: generate one study or a cohort.
 
 use super::output::{write_study, OutputFormat};
-use super::{cohort_case_seed, generate, PhantomConfig, Preset};
+use super::{cohort_case_seed, generate, Family, PhantomConfig, Preset};
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use std::path::PathBuf;
@@ -14,6 +14,25 @@ pub enum PresetArg {
     Standard,
     /// CTA 128×128×96 @ 1.6×1.6×2 mm, SPECT 64³ @ 3.2 mm.
     Small,
+}
+
+/// Generator family.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FamilyArg {
+    /// The original generator (axis-aligned short-axis SPECT, centred heart).
+    Basic,
+    /// Clinical variety: oblique short-axis or transaxial SPECT, hot foci,
+    /// adult LV sizes, CTA fields of view, slice orders, patient positions.
+    Clinical,
+}
+
+impl FamilyArg {
+    fn family(self) -> Family {
+        match self {
+            FamilyArg::Basic => Family::Basic,
+            FamilyArg::Clinical => Family::Clinical,
+        }
+    }
 }
 
 /// Image formats to write.
@@ -39,6 +58,9 @@ pub struct StudyOptions {
     /// Grid sizes.
     #[arg(long, value_enum, default_value_t = PresetArg::Standard)]
     pub preset: PresetArg,
+    /// Generator family (same seed, different family: a different patient).
+    #[arg(long, value_enum, default_value_t = FamilyArg::Basic)]
+    pub family: FamilyArg,
     /// Image formats (labels, truth.json and surfaces are always written).
     #[arg(long, value_enum, default_value_t = FormatArg::Both)]
     pub format: FormatArg,
@@ -78,7 +100,7 @@ fn config_of(o: &StudyOptions, seed: u64) -> PhantomConfig {
         PresetArg::Standard => Preset::Standard,
         PresetArg::Small => Preset::Small,
     };
-    PhantomConfig::preset(preset, seed)
+    PhantomConfig::family_preset(o.family.family(), preset, seed)
 }
 
 fn format_of(o: &StudyOptions) -> OutputFormat {
@@ -103,7 +125,8 @@ fn one(o: &StudyOptions, seed: u64, dir: &std::path::Path) -> anyhow::Result<()>
         .map(|(name, s)| format!("{name} {s:.2} s"))
         .collect();
     println!(
-        "seed {seed} -> {}: generated in {:.2} s [{}], written in {:.2} s ({} defects, scale {:.3})",
+        "{} seed {seed} -> {}: generated in {:.2} s [{}], written in {:.2} s ({} defects, scale {:.3})",
+        o.family.family().name(),
         dir.display(),
         (t1 - t0).as_secs_f64(),
         stages.join(", "),
@@ -133,6 +156,7 @@ pub fn run(args: PhantomArgs) -> anyhow::Result<()> {
             let path = study.out.join("cohort.json");
             let text = serde_json::to_string_pretty(&serde_json::json!({
                 "base_seed": study.seed,
+                "family": study.family.family().name(),
                 "count": count,
                 "cases": manifest,
             }))?;

@@ -13,6 +13,35 @@ pub enum Preset {
     Small,
 }
 
+/// Which generator draws the patient and how it is imaged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Family {
+    /// The original generator: axis-aligned short-axis SPECT, centred heart,
+    /// spheroid LV, no hot extracardiac focus. Bit-for-bit stable per seed.
+    #[default]
+    Basic,
+    /// Clinical variety ([`super::clinical`]): oblique short-axis or transaxial
+    /// SPECT, hot liver/stomach/bowel foci, adult LV sizes, CTA fields of view,
+    /// slice orders and patient positions as scanners write them.
+    Clinical,
+}
+
+impl Family {
+    /// Name as written on the command line and in truth.json / cohort.json.
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::Basic => "basic",
+            Family::Clinical => "clinical",
+        }
+    }
+
+    /// `true` for [`Family::Basic`] (its truth.json omits the field, as before).
+    pub fn is_basic(&self) -> bool {
+        *self == Family::Basic
+    }
+}
+
 /// A voxel grid request: dimensions and spacing (mm) along i, j, k.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GridSpec {
@@ -41,9 +70,16 @@ pub struct PhantomConfig {
     pub seed: u64,
     /// Preset the grids came from (recorded in truth.json).
     pub preset: Preset,
-    /// CTA grid (axis-aligned LPS, axial slices).
+    /// Generator family. Absent in truth.json means [`Family::Basic`].
+    #[serde(default, skip_serializing_if = "Family::is_basic")]
+    pub family: Family,
+    /// CTA grid (axis-aligned LPS, axial slices). For [`Family::Clinical`]:
+    /// the in-plane matrix and the largest slice count; the drawn field of
+    /// view, spacing and slice order are in `truth.cta_geometry`.
     pub cta_grid: GridSpec,
-    /// SPECT grid (axis-aligned in SPECT world, short-axis orientation).
+    /// SPECT grid (axis-aligned in SPECT world, short-axis orientation). For
+    /// [`Family::Clinical`]: dimensions and spacing; the drawn orientation and
+    /// position are in `truth.spect_geometry`.
     pub spect_grid: GridSpec,
     /// Landmarks sampled along each interventricular groove, apex included.
     pub groove_points: usize,
@@ -108,7 +144,15 @@ pub enum ConfigError {
 pub const MAX_GRID_VOXELS: u64 = 1 << 28;
 
 impl PhantomConfig {
-    /// The configuration of `preset` for `seed`.
+    /// The configuration of `preset` for `seed` in `family`.
+    pub fn family_preset(family: Family, preset: Preset, seed: u64) -> Self {
+        PhantomConfig {
+            family,
+            ..Self::preset(preset, seed)
+        }
+    }
+
+    /// The configuration of `preset` for `seed` (basic family).
     pub fn preset(preset: Preset, seed: u64) -> Self {
         let (cta_grid, spect_grid) = match preset {
             Preset::Standard => (
@@ -135,6 +179,7 @@ impl PhantomConfig {
         PhantomConfig {
             seed,
             preset,
+            family: Family::Basic,
             cta_grid,
             spect_grid,
             groove_points: 9,

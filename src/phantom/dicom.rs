@@ -23,6 +23,10 @@ pub enum DicomWriteError {
     /// The object could not be encoded (a bug: report the seed).
     #[error("cannot encode DICOM object: {0}")]
     Encode(String),
+    /// A multi-frame grid whose slice axis is not row × column (left-handed)
+    /// cannot be described by one Image Orientation (Patient); flip an axis.
+    #[error("the NM grid is left-handed: its slice axis is not row x column")]
+    LeftHanded,
     /// The volume cannot be stored as DICOM (more than 65535 rows/columns/frames).
     #[error("volume {dims:?} is too large for DICOM rows/columns/frames")]
     TooLarge {
@@ -76,8 +80,27 @@ fn orientation(g: &Geometry) -> ([f64; 6], [f64; 3]) {
     ([d[0][0], d[0][1], d[0][2], d[1][0], d[1][1], d[1][2]], d[2])
 }
 
+/// What the DICOM objects say about how the study was acquired.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Acquisition<'a> {
+    /// Patient Position (0018,5100) of both objects, e.g. `HFS`, `FFS`.
+    pub patient_position: &'a str,
+    /// Series Description of the NM object.
+    pub spect_description: &'a str,
+}
+
+impl Default for Acquisition<'_> {
+    /// What the basic family has always written.
+    fn default() -> Self {
+        Acquisition {
+            patient_position: "FFS",
+            spect_description: "MPI SPECT short axis (synthetic)",
+        }
+    }
+}
+
 /// Elements shared by both objects: patient, study, equipment.
-fn common(obj: &mut InMemDicomObject, seed: u64) {
+fn common(obj: &mut InMemDicomObject, seed: u64, acquisition: &Acquisition<'_>) {
     put_str(
         obj,
         tags::PATIENT_NAME,
@@ -112,7 +135,12 @@ fn common(obj: &mut InMemDicomObject, seed: u64) {
     put_str(obj, tags::MANUFACTURER, VR::LO, "cardiofuse phantom");
     put_str(obj, tags::BODY_PART_EXAMINED, VR::CS, "HEART");
     put_str(obj, tags::POSITION_REFERENCE_INDICATOR, VR::LO, "");
-    put_str(obj, tags::PATIENT_POSITION, VR::CS, "FFS");
+    put_str(
+        obj,
+        tags::PATIENT_POSITION,
+        VR::CS,
+        acquisition.patient_position,
+    );
     put_u16(obj, tags::SAMPLES_PER_PIXEL, 1);
     put_str(obj, tags::PHOTOMETRIC_INTERPRETATION, VR::CS, "MONOCHROME2");
 }
@@ -133,6 +161,21 @@ fn write_file(obj: InMemDicomObject, path: &Path) -> Result<(), DicomWriteError>
 /// # Errors
 /// [`DicomWriteError`] when a file cannot be written.
 pub fn write_ct_series(dir: &Path, cta: &Volume<f32>, seed: u64) -> Result<(), DicomWriteError> {
+    write_ct_series_as(dir, cta, seed, &Acquisition::default())
+}
+
+/// [`write_ct_series`] with the given acquisition description. Image
+/// Position (Patient) follows the grid slice by slice, so a negative slice
+/// step or a flipped row direction (feet-first) is written as it is.
+///
+/// # Errors
+/// [`DicomWriteError`] when a file cannot be written.
+pub fn write_ct_series_as(
+    dir: &Path,
+    cta: &Volume<f32>,
+    seed: u64,
+    acquisition: &Acquisition<'_>,
+) -> Result<(), DicomWriteError> {
     let g = &cta.geometry;
     let [nx, ny, nz] = g.dims;
     if nx > 65535 || ny > 65535 {
@@ -144,7 +187,7 @@ pub fn write_ct_series(dir: &Path, cta: &Volume<f32>, seed: u64) -> Result<(), D
     let frame = phantom_uid(seed, "cta-frame-of-reference");
     (0..nz).into_par_iter().try_for_each(|k| {
         let mut obj = InMemDicomObject::new_empty();
-        common(&mut obj, seed);
+        common(&mut obj, seed, acquisition);
         put_str(
             &mut obj,
             tags::SOP_CLASS_UID,
@@ -254,6 +297,22 @@ pub fn write_nm_multiframe(
     spect: &Volume<f32>,
     seed: u64,
 ) -> Result<(), DicomWriteError> {
+    write_nm_multiframe_as(path, spect, seed, &Acquisition::default())
+}
+
+/// [`write_nm_multiframe`] with the given acquisition description. The grid's
+/// direction must be a proper rotation (DICOM's slice normal is row × column);
+/// oblique (reoriented) grids are written through Image Orientation (Patient).
+///
+/// # Errors
+/// [`DicomWriteError`] when the file cannot be written, the counts exceed 16
+/// bits, or the grid is left-handed ([`DicomWriteError::LeftHanded`]).
+pub fn write_nm_multiframe_as(
+    path: &Path,
+    spect: &Volume<f32>,
+    seed: u64,
+    acquisition: &Acquisition<'_>,
+) -> Result<(), DicomWriteError> {
     let g = &spect.geometry;
     let [nx, ny, nz] = g.dims;
     if nx > 65535 || ny > 65535 || nz > 65535 {
@@ -262,10 +321,13 @@ pub fn write_nm_multiframe(
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)?;
     }
+    if g.direction_matrix().determinant() < 0.0 {
+        return Err(DicomWriteError::LeftHanded);
+    }
     let (iop, _) = orientation(g);
     let ipp = g.index_to_point(&nalgebra::Point3::origin());
     let mut obj = InMemDicomObject::new_empty();
-    common(&mut obj, seed);
+    common(&mut obj, seed, acquisition);
     put_str(
         &mut obj,
         tags::SOP_CLASS_UID,
@@ -296,7 +358,7 @@ pub fn write_nm_multiframe(
         &mut obj,
         tags::SERIES_DESCRIPTION,
         VR::LO,
-        "MPI SPECT short axis (synthetic)",
+        acquisition.spect_description,
     );
     put_str(&mut obj, tags::INSTANCE_NUMBER, VR::IS, "1");
     obj.put(DataElement::new(

@@ -12,6 +12,7 @@
 pub mod anatomy;
 pub(crate) mod blur;
 pub mod cli;
+pub mod clinical;
 pub mod config;
 pub mod coronary;
 pub mod cta;
@@ -27,7 +28,7 @@ pub mod surface;
 pub mod truth;
 
 pub use anatomy::{Anatomy, Tissue};
-pub use config::{ConfigError, GridSpec, PhantomConfig, Preset};
+pub use config::{ConfigError, Family, GridSpec, PhantomConfig, Preset};
 pub use deformation::GaussianRbfField;
 pub use rng::cohort_case_seed;
 pub use surface::{SurfaceCloud, SurfacePart};
@@ -174,6 +175,70 @@ fn landmark_set(
     })
 }
 
+/// The parameters [`generate`] draws for `config` (nothing is rendered):
+/// cheap, for choosing cases by their properties or auditing a truth file
+/// (`draw_params(&truth.config) == truth.generator`).
+pub fn draw_params(config: &PhantomConfig) -> params::PatientParams {
+    match config.family {
+        Family::Basic => params::draw(
+            config.seed,
+            Vector3::from(CTA_CENTRE_MM),
+            Vector3::from(SPECT_CENTRE_MM),
+            config.max_deformation_mm,
+        ),
+        Family::Clinical => clinical::draw(
+            config,
+            Vector3::from(CTA_CENTRE_MM),
+            Vector3::from(SPECT_CENTRE_MM),
+        ),
+    }
+}
+
+/// Anatomy, truth transform and both grids of a clinical-family case: the
+/// grids are placed from the anatomy and (for the SPECT slab) from the exact
+/// inverse truth at the apex and base.
+fn clinical_setup(
+    config: &PhantomConfig,
+) -> Result<
+    (
+        Anatomy,
+        GaussianRbfField,
+        Similarity,
+        Transform,
+        Geometry,
+        Geometry,
+    ),
+    PhantomError,
+> {
+    let anatomy = Anatomy::new(draw_params(config));
+    let c = anatomy.epi_semi_axes()[2];
+    let zb = anatomy.z_base();
+    let lv_centre = anatomy.heart_to_world(&Point3::new(0.0, 0.0, 0.5 * (zb - c)));
+    let field = GaussianRbfField::new(anatomy.spect().bumps.clone());
+    let similarity = clinical::similarity(&anatomy.params, &lv_centre);
+    let spect_to_cta = Transform::displacement(Arc::new(field.clone()))
+        .then(Transform::linear(similarity.to_matrix()));
+    let cta_geometry = clinical::cta_geometry(&anatomy.params, config, &lv_centre)?;
+    let direction = clinical::spect_direction(&anatomy.params, &similarity);
+    let inverse = |h: Point3<f64>| spect_to_cta.apply_inverse(&anatomy.heart_to_world(&h));
+    let spect_geometry = clinical::spect_geometry(
+        &anatomy.params,
+        config,
+        direction,
+        &spect_to_cta.apply_inverse(&lv_centre)?,
+        &inverse(Point3::new(0.0, 0.0, -c))?,
+        &inverse(Point3::new(0.0, 0.0, zb))?,
+    )?;
+    Ok((
+        anatomy,
+        field,
+        similarity,
+        spect_to_cta,
+        cta_geometry,
+        spect_geometry,
+    ))
+}
+
 /// Generates the study of `config`.
 ///
 /// # Errors
@@ -181,19 +246,33 @@ fn landmark_set(
 /// a generator defect.
 pub fn generate(config: &PhantomConfig) -> Result<Phantom, PhantomError> {
     config.validate()?;
-    let cta_geometry = grid(&config.cta_grid, CTA_CENTRE_MM)?;
-    let spect_geometry = grid(&config.spect_grid, SPECT_CENTRE_MM)?;
-    let params = params::draw(
-        config.seed,
-        Vector3::from(CTA_CENTRE_MM),
-        Vector3::from(SPECT_CENTRE_MM),
-        config.max_deformation_mm,
-    );
-    let anatomy = Anatomy::new(params);
-    let field = GaussianRbfField::new(anatomy.spect().bumps.clone());
-    let similarity = truth_similarity(&anatomy);
-    let spect_to_cta = Transform::displacement(Arc::new(field.clone()))
-        .then(Transform::linear(similarity.to_matrix()));
+    let (anatomy, field, similarity, spect_to_cta, cta_geometry, spect_geometry) =
+        match config.family {
+            Family::Basic => {
+                let cta_geometry = grid(&config.cta_grid, CTA_CENTRE_MM)?;
+                let spect_geometry = grid(&config.spect_grid, SPECT_CENTRE_MM)?;
+                let params = params::draw(
+                    config.seed,
+                    Vector3::from(CTA_CENTRE_MM),
+                    Vector3::from(SPECT_CENTRE_MM),
+                    config.max_deformation_mm,
+                );
+                let anatomy = Anatomy::new(params);
+                let field = GaussianRbfField::new(anatomy.spect().bumps.clone());
+                let similarity = truth_similarity(&anatomy);
+                let spect_to_cta = Transform::displacement(Arc::new(field.clone()))
+                    .then(Transform::linear(similarity.to_matrix()));
+                (
+                    anatomy,
+                    field,
+                    similarity,
+                    spect_to_cta,
+                    cta_geometry,
+                    spect_geometry,
+                )
+            }
+            Family::Clinical => clinical_setup(config)?,
+        };
 
     let mut clock = std::time::Instant::now();
     let mut timings = Vec::new();
@@ -238,7 +317,7 @@ pub fn generate(config: &PhantomConfig) -> Result<Phantom, PhantomError> {
         version: truth::TRUTH_VERSION,
         seed: config.seed,
         config: config.clone(),
-        conventions: truth::conventions(),
+        conventions: truth::conventions(config.family),
         spect_to_cta: TransformRecord {
             description:
                 "x_cta = similarity_spect_to_cta(q + u(q)), u = displacement_in_spect_world".into(),

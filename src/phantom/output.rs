@@ -1,5 +1,6 @@
 //! Writes a generated study to a directory under the fixed file names.
 
+use super::clinical::SpectOrientation;
 use super::dicom::{self, DicomWriteError};
 use super::surface::write_ply;
 use super::{preview, Phantom};
@@ -82,6 +83,22 @@ fn create(path: &Path) -> Result<BufWriter<std::fs::File>, OutputError> {
     ))
 }
 
+/// How the DICOM objects describe the study: the basic family keeps what it
+/// always wrote; the clinical family its drawn patient position and SPECT
+/// orientation.
+fn dicom_acquisition(phantom: &Phantom) -> dicom::Acquisition<'static> {
+    match phantom.anatomy.clinical() {
+        None => dicom::Acquisition::default(),
+        Some(cl) => dicom::Acquisition {
+            patient_position: cl.cta.patient_position(),
+            spect_description: match cl.spect.orientation {
+                SpectOrientation::ShortAxis => "MPI SPECT short axis (synthetic)",
+                SpectOrientation::Transaxial => "MPI SPECT transaxial (synthetic)",
+            },
+        },
+    }
+}
+
 /// Writes `phantom` into `dir` (created if missing); `preview` adds `preview.png`.
 ///
 /// # Errors
@@ -110,15 +127,18 @@ pub fn write_study(
             write_nifti_labels_gz(&dir.join(files::CTA_LABELS), &phantom.cta_labels)?;
             write_nifti_labels_gz(&dir.join(files::SPECT_LABELS), &phantom.spect_labels)?;
             if dicom {
-                dicom::write_ct_series(
+                let acquisition = dicom_acquisition(phantom);
+                dicom::write_ct_series_as(
                     &dir.join(files::CTA_DICOM_DIR),
                     &phantom.cta,
                     phantom.config.seed,
+                    &acquisition,
                 )?;
-                dicom::write_nm_multiframe(
+                dicom::write_nm_multiframe_as(
                     &dir.join(files::SPECT_DICOM),
                     &phantom.spect,
                     phantom.config.seed,
+                    &acquisition,
                 )?;
             }
             let truth_path = dir.join(files::TRUTH);

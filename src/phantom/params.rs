@@ -175,6 +175,9 @@ pub struct PatientParams {
     pub placement: Placement,
     /// SPECT imaging and truth transform parameters.
     pub spect: SpectParams,
+    /// What only the clinical family draws (absent for the basic family).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clinical: Option<super::clinical::ClinicalParams>,
 }
 
 /// Reference heart orientation in LPS: apex left, anterior, inferior.
@@ -190,11 +193,11 @@ pub(crate) fn reference_heart_rotation() -> Matrix3<f64> {
     Matrix3::from_columns(&[x, y, z])
 }
 
-fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
+pub(crate) fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * rng.random::<f64>()
 }
 
-fn unit_vector(rng: &mut ChaCha8Rng) -> Vector3<f64> {
+pub(crate) fn unit_vector(rng: &mut ChaCha8Rng) -> Vector3<f64> {
     // uniform on the sphere: z uniform, azimuth uniform
     let z = uniform(rng, -1.0, 1.0);
     let phi = uniform(rng, 0.0, 2.0 * PI);
@@ -327,6 +330,7 @@ pub(crate) fn draw(
         cta,
         placement,
         spect,
+        clinical: None,
     }
 }
 

@@ -124,19 +124,44 @@ pub fn render(p: &Phantom) -> (usize, Vec<u8>) {
     };
     let centre_spect = Point3::from(lm.spect.lv_centre_mm);
     let spect_fov = FOV_MM / p.truth.spect_to_cta.similarity_spect_to_cta.scale;
+    // basic: the SPECT grid is near short axis already; clinical: cut the
+    // planes in the heart frame seen from SPECT world (R^T H), whatever the grid
+    let (sx, sy, sz, hi) = match p.anatomy.clinical() {
+        None => (
+            Vector3::x(),
+            Vector3::y(),
+            Vector3::z(),
+            p.spect.data.iter().cloned().fold(1.0f32, f32::max) * 0.9,
+        ),
+        Some(_) => {
+            let r = p
+                .truth
+                .spect_to_cta
+                .similarity_spect_to_cta
+                .to_similarity()
+                .rotation;
+            let to_spect = |v: Vector3<f64>| r.transpose() * v;
+            (
+                to_spect(heart_x),
+                to_spect(p.anatomy.heart_vector_to_world(&Vector3::y())),
+                to_spect(heart_z),
+                // foci may be brighter than the heart: scale to the myocardium
+                p.anatomy.spect().peak_counts as f32 * 1.2,
+            )
+        }
+    };
     let sax = Plane {
         centre: centre_spect,
-        right: Vector3::x(),
-        down: Vector3::y(),
+        right: sx,
+        down: sy,
         fov_mm: spect_fov,
     };
     let vla = Plane {
         centre: centre_spect,
-        right: Vector3::y(),
-        down: -Vector3::z(),
+        right: sy,
+        down: -sz,
         fov_mm: spect_fov,
     };
-    let hi = p.spect.data.iter().cloned().fold(1.0f32, f32::max) * 0.9;
     let panels = [
         cta_panel(p, &axial),
         cta_panel(p, &long_axis),

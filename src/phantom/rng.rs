@@ -16,6 +16,8 @@ pub(crate) enum Stream {
     CtaNoise = 2,
     /// SPECT Poisson noise (one sub-stream per slice).
     SpectNoise = 3,
+    /// Clinical-family parameters (anatomy, acquisition, foci).
+    Clinical = 4,
 }
 
 /// SplitMix64 finaliser: spreads nearby inputs over the whole 64-bit range.

@@ -8,6 +8,7 @@
 
 use super::anatomy::{Anatomy, Tissue};
 use super::blur::gaussian_blur;
+use super::clinical::Focus;
 use super::rng::{stream, Stream};
 use crate::imaging::{Geometry, Volume};
 use crate::registration::Transform;
@@ -30,12 +31,83 @@ fn subsamples(spacing: f64) -> usize {
 }
 
 /// Renders the SPECT counts and LV-myocardium labels on `geometry` (SPECT
-/// world), pulling anatomy through `spect_to_cta`.
+/// world), pulling anatomy through `spect_to_cta`: [`expected_counts`], then
+/// Poisson noise.
 pub fn render(
     anatomy: &Anatomy,
     geometry: &Geometry,
     spect_to_cta: &Transform,
     seed: u64,
+) -> (Volume<f32>, Volume<u8>) {
+    let (mut counts, labels) = expected_counts(anatomy, geometry, spect_to_cta);
+    let plane = geometry.dims[0] * geometry.dims[1];
+    counts
+        .data
+        .par_chunks_mut(plane)
+        .enumerate()
+        .for_each(|(k, values)| {
+            let mut rng = stream(seed, Stream::SpectNoise, k as u64);
+            for v in values.iter_mut() {
+                let lambda = *v as f64;
+                *v = match Poisson::new(lambda) {
+                    Ok(p) if lambda > 0.0 => p.sample(&mut rng) as f32,
+                    _ => 0.0,
+                };
+            }
+        });
+    (counts, labels)
+}
+
+/// Fraction of each voxel of `geometry` inside `focus` (CTA world), through
+/// `spect_to_cta`; sub-sampled only near the focus boundary.
+fn focus_occupancy(
+    focus: &Focus,
+    geometry: &Geometry,
+    spect_to_cta: &Transform,
+    offsets: &[Vector3<f64>],
+    reach: f64,
+) -> Vec<f32> {
+    let [nx, ny, _] = geometry.dims;
+    let to_world = geometry.index_to_world();
+    // the ellipsoid estimate changes by at most 2 per mm
+    let margin = 2.0 * reach + 0.5;
+    let mut out = vec![0.0f32; geometry.voxel_count()];
+    out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, o)| {
+        for j in 0..ny {
+            for i in 0..nx {
+                let centre = to_world.transform_point(&Point3::new(i as f64, j as f64, k as f64));
+                let d = focus.signed_distance(&spect_to_cta.apply(&centre));
+                o[i + nx * j] = if d > margin {
+                    0.0
+                } else if d < -margin {
+                    1.0
+                } else {
+                    let inside = offsets
+                        .iter()
+                        .filter(|off| {
+                            let ijk =
+                                Point3::new(i as f64 + off.x, j as f64 + off.y, k as f64 + off.z);
+                            let x = spect_to_cta.apply(&to_world.transform_point(&ijk));
+                            focus.signed_distance(&x) <= 0.0
+                        })
+                        .count();
+                    (inside as f64 / offsets.len() as f64) as f32
+                };
+            }
+        }
+    });
+    out
+}
+
+/// The noise-free SPECT (expected counts per voxel) and the LV-myocardium
+/// labels: uptake with partial volume, resolution blur, scaled so the
+/// brightest blurred myocardial voxel of the heart alone expects
+/// `peak_counts`; each clinical-family focus is blurred on its own and added
+/// with its peak at `peak_ratio` times that.
+pub fn expected_counts(
+    anatomy: &Anatomy,
+    geometry: &Geometry,
+    spect_to_cta: &Transform,
 ) -> (Volume<f32>, Volume<u8>) {
     let [nx, ny, _] = geometry.dims;
     let plane = nx * ny;
@@ -130,20 +202,22 @@ pub fn render(
         activity.iter().cloned().fold(0.0f32, f32::max)
     }
     .max(1e-6);
+    let foci = anatomy.clinical().map_or(&[][..], |c| c.foci.as_slice());
+    for focus in foci {
+        let mut channel = focus_occupancy(focus, geometry, spect_to_cta, &offsets, reach);
+        gaussian_blur(&mut channel, geometry.dims, sigma_voxels);
+        let focus_peak = channel.iter().cloned().fold(0.0f32, f32::max);
+        // a focus wholly outside the field of view adds nothing
+        if focus_peak > 0.0 {
+            let w = focus.peak_ratio as f32 * peak / focus_peak;
+            activity
+                .par_iter_mut()
+                .zip(&channel)
+                .for_each(|(a, &c)| *a += w * c);
+        }
+    }
     let scale = anatomy.spect().peak_counts as f32 / peak;
-    activity
-        .par_chunks_mut(plane)
-        .enumerate()
-        .for_each(|(k, values)| {
-            let mut rng = stream(seed, Stream::SpectNoise, k as u64);
-            for v in values.iter_mut() {
-                let lambda = (*v * scale) as f64;
-                *v = match Poisson::new(lambda) {
-                    Ok(p) if lambda > 0.0 => p.sample(&mut rng) as f32,
-                    _ => 0.0,
-                };
-            }
-        });
+    activity.par_iter_mut().for_each(|v| *v *= scale);
     (
         Volume {
             geometry: geometry.clone(),

@@ -211,8 +211,8 @@ pub(crate) fn triple(p: &Point3<f64>) -> [f64; 3] {
 }
 
 /// The conventions block of truth.json.
-pub(crate) fn conventions() -> BTreeMap<String, String> {
-    [
+pub(crate) fn conventions(family: super::Family) -> BTreeMap<String, String> {
+    let mut map: BTreeMap<String, String> = [
         ("world", "DICOM patient LPS, millimetres; CTA world and SPECT world are different spaces"),
         ("spect_to_cta", "x_cta = S(q + u(q)) for q in SPECT world: displacement u first (Gaussian RBF, evaluated in SPECT world), then similarity S(p) = scale*R*p + t"),
         ("cta_to_spect", "q = inverse: p = S^-1(x), then solve q + u(q) = p by q <- p - u(q) (contraction, Lipschitz bound < 0.5)"),
@@ -226,5 +226,16 @@ pub(crate) fn conventions() -> BTreeMap<String, String> {
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v.to_string()))
-    .collect()
+    .collect();
+    if family == super::Family::Clinical {
+        for (k, v) in [
+            ("spect_frame", "clinical family: SPECT world is the patient's LPS frame on the SPECT table; a short-axis grid carries the reorientation in spect_geometry.direction (column 2 = LV long axis from apex to base, up to generator.spect.sax_tilt_deg; any in-plane rotation), a transaxial grid has identity direction"),
+            ("cta_frame", "clinical family: cta_geometry.direction is diag(+-1, 1, +-1): i runs to patient right for feet-first (FFS) studies, k runs inferior for a negative z step"),
+            ("foci", "clinical family: generator.clinical.foci are ellipsoids in CTA world (liver, stomach, bowel), rendered in SPECT with their blurred peak at peak_ratio times the heart's myocardial peak; only the liver is also a CTA tissue"),
+            ("family", "config.family = clinical; generator.clinical.family and generator_version identify the generator that drew every value under generator"),
+        ] {
+            map.insert(k.to_string(), v.to_string());
+        }
+    }
+    map
 }
