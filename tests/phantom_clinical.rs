@@ -584,3 +584,174 @@ fn same_json(a: &serde_json::Value, b: &serde_json::Value, path: &str) {
         _ => assert_eq!(a, b, "{path}"),
     }
 }
+
+/// A `n`³ grid of `h` mm voxels centred on `centre` (axis-aligned).
+fn fine_grid(centre: &Point3<f64>, n: usize, h: f64) -> cardiofuse::imaging::Geometry {
+    let half = 0.5 * (n as f64 - 1.0) * h;
+    cardiofuse::imaging::Geometry::axis_aligned(
+        [n; 3],
+        [h; 3],
+        [centre.x - half, centre.y - half, centre.z - half],
+    )
+    .unwrap()
+}
+
+#[test]
+fn calcified_plaques_sit_on_the_coronary_wall_at_their_drawn_ct_number() {
+    let seed = seed_where(0, |p| {
+        p.clinical
+            .as_ref()
+            .unwrap()
+            .calcifications
+            .iter()
+            .any(|c| c.radius_mm > 1.0)
+    });
+    let mut params = phantom::draw_params(&config(seed));
+    // streaks from the vein would add to the plaque's value
+    params.clinical.as_mut().unwrap().svc = None;
+    let anatomy = phantom::Anatomy::new(params.clone());
+    let cl = params.clinical.as_ref().unwrap();
+    let mut checked = 0;
+    for c in cl.calcifications.iter().filter(|c| c.radius_mm > 1.0) {
+        let centre = phantom::cta::calcification_centre(&anatomy, c).unwrap();
+        // on the lumen wall: the coronary tube's signed distance is about zero there
+        let wall = anatomy.distances(&centre).d[Tissue::Coronary as usize];
+        // (to within the centre line's discretisation and taper)
+        assert!(
+            wall.abs() < 1.0,
+            "plaque centre {wall} mm from the lumen wall"
+        );
+        // a 0.5 mm grid: the voxel at the plaque centre is all plaque
+        let g = fine_grid(&centre, 9, 0.5);
+        let img = phantom::cta::clean_image(&anatomy, &g);
+        let v = *img.at(4, 4, 4) as f64;
+        // a later plaque may overlap this one
+        let overlapped = cl.calcifications.iter().any(|o| {
+            o != c
+                && phantom::cta::calcification_centre(&anatomy, o)
+                    .is_some_and(|oc| (oc - centre).norm() < o.radius_mm + c.radius_mm + 1.0)
+        });
+        if !overlapped {
+            assert!((v - c.hu).abs() < 1e-3, "{v} HU at a {} HU plaque", c.hu);
+            checked += 1;
+        }
+    }
+    assert!(checked > 0);
+}
+
+#[test]
+fn svc_contrast_and_streaks_are_added_as_drawn() {
+    let seed = seed_where(0, |p| {
+        p.clinical
+            .as_ref()
+            .unwrap()
+            .svc
+            .as_ref()
+            .is_some_and(|s| s.streaks.len() >= 3)
+    });
+    let params = phantom::draw_params(&config(seed));
+    let svc = params.clinical.as_ref().unwrap().svc.clone().unwrap();
+    let with = phantom::Anatomy::new(params.clone());
+    let mut quiet = params.clone();
+    quiet
+        .clinical
+        .as_mut()
+        .unwrap()
+        .svc
+        .as_mut()
+        .unwrap()
+        .streaks
+        .clear();
+    let without = phantom::Anatomy::new(quiet);
+    let [ax, ay] = svc.axis_xy_mm;
+    let centre = Point3::new(ax, ay, svc.bottom_z_mm + 40.0);
+    let g = fine_grid(&centre, 41, 1.0);
+    let a = phantom::cta::clean_image(&with, &g);
+    let b = phantom::cta::clean_image(&without, &g);
+    // the vein's axis carries the contrast (unless the heart is there)
+    let d = with.distances(&centre);
+    if d.lv_region().min(d.rv_region()) > 1.0 {
+        assert!((*a.at(20, 20, 20) as f64 - svc.hu).abs() < 1e-3);
+    }
+    // the difference is the streak sum, evaluated here from the record alone
+    let mut worst = 0.0f64;
+    let mut energy = 0.0f64;
+    for n in 0..a.data.len() {
+        let ijk = Point3::new((n % 41) as f64, ((n / 41) % 41) as f64, (n / 1681) as f64);
+        let x = g.index_to_point(&ijk);
+        let r = Vector3::new(x.x - ax, x.y - ay, 0.0);
+        let outside = r.norm() - svc.radius_mm;
+        let mut expected = 0.0;
+        if outside > 0.0 && x.z >= svc.bottom_z_mm {
+            for s in &svc.streaks {
+                let e = s.angle_deg.to_radians();
+                let across = r.x * e.sin() - r.y * e.cos();
+                if across.abs() <= 4.0 * s.width_mm {
+                    expected += s.amplitude_hu
+                        * (-(across * across) / (2.0 * s.width_mm * s.width_mm)).exp()
+                        * (-outside / s.decay_mm).exp();
+                }
+            }
+        }
+        let diff = (a.data[n] - b.data[n]) as f64;
+        worst = worst.max((diff - expected).abs());
+        energy += expected.abs();
+    }
+    assert!(energy > 1000.0, "no streak crosses the test grid");
+    assert!(worst < 0.05, "streaks differ from the record by {worst} HU");
+}
+
+#[test]
+fn clinical_lv_surface_lies_on_the_asymmetric_epicardium_and_defects_lower_the_counts() {
+    let seed = seed_where(0, |p| {
+        let cl = p.clinical.as_ref().unwrap();
+        let s = &p.shape;
+        let ratio = s.lv_epi_radius_y_mm.unwrap() / s.lv_epi_radius_mm;
+        cl.spect.cut.is_none()
+            && (ratio - 1.0).abs() > 0.12
+            && p.spect
+                .defects
+                .iter()
+                .any(|d| d.half_width_deg > 30.0 && d.half_height > 0.2)
+    });
+    let p = generate(seed);
+    for (x, part) in p.lv_surface.cta.iter().zip(&p.lv_surface.part) {
+        if *part == phantom::SurfacePart::LvEpicardium {
+            let d = p.anatomy.distances(x).lv_region();
+            assert!(d.abs() < 1e-6, "surface point {d} mm off the epicardium");
+        }
+    }
+    // a defect's mid-wall centre is darker than the wall opposite it
+    let (expected, _) =
+        phantom::spect::expected_counts(&p.anatomy, &p.spect.geometry, &p.spect_to_cta);
+    let g = &p.spect.geometry;
+    let sample = |q: &Point3<f64>| {
+        let ijk = g.point_to_index(q);
+        *expected.at(
+            ijk.x.round() as usize,
+            ijk.y.round() as usize,
+            ijk.z.round() as usize,
+        )
+    };
+    let d = p
+        .truth
+        .defects
+        .iter()
+        .find(|d| d.defect.half_width_deg > 30.0 && d.defect.half_height > 0.2)
+        .unwrap();
+    let lm = &p.truth.landmarks.spect;
+    let c = Point3::from(lm.lv_centre_mm);
+    let axis = (c - Point3::from(lm.apex_mm)).normalize();
+    let dc = Point3::from(d.centre_spect_mm);
+    let radial = (dc - c) - axis * (dc - c).dot(&axis);
+    let remote = dc - 2.0 * radial;
+    let (in_defect, opposite) = (sample(&dc), sample(&remote));
+    println!(
+        "seed {seed}: defect {} severity {:.2}: {in_defect:.1} vs {opposite:.1} expected counts",
+        d.defect.territory, d.defect.severity
+    );
+    assert!(
+        in_defect < 0.8 * opposite,
+        "{in_defect} !< 0.8 * {opposite}"
+    );
+}

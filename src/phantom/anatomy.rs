@@ -143,15 +143,16 @@ impl Anatomy {
     pub fn new(params: PatientParams) -> Self {
         let s = &params.shape;
         let a = s.lv_epi_radius_mm;
+        let b = s.lv_epi_radius_y_mm.unwrap_or(a);
         let c = s.lv_epi_half_length_mm;
-        let epi = [a, a, c];
-        let endo = [a - s.lv_wall_mm, a - s.lv_wall_mm, c - s.lv_apex_wall_mm];
+        let epi = [a, b, c];
+        let endo = [a - s.lv_wall_mm, b - s.lv_wall_mm, c - s.lv_apex_wall_mm];
         let z_base = s.base_fraction * c;
         let aorta_root = Point3::new(0.2 * a, 0.35 * a, z_base);
         let aorta_dir = Vector3::new(0.25, 0.15, 1.0).normalize();
         let aorta_tip = aorta_root + aorta_dir * s.aorta_length_mm;
         let la_centre = Vector3::new(-0.35 * a, -0.2 * a, z_base + 0.6 * s.la_semi_axes_mm[2]);
-        let bound_radius = c.max(a + s.rv_max_thickness_mm) + s.aorta_length_mm + 25.0;
+        let bound_radius = c.max(a.max(b) + s.rv_max_thickness_mm) + s.aorta_length_mm + 25.0;
         let liver = params.clinical.as_ref().and_then(|cl| {
             cl.foci
                 .iter()
@@ -205,7 +206,7 @@ impl Anatomy {
         self.z_base
     }
 
-    /// Epicardial spheroid semi-axes (a, a, c).
+    /// Epicardial spheroid semi-axes (a, b, c); `b = a` but in the clinical family.
     pub fn epi_semi_axes(&self) -> [f64; 3] {
         self.epi
     }
@@ -261,12 +262,12 @@ impl Anatomy {
 
     /// LV epicardial point at normalised height `zeta` (0..=1) and azimuth `phi`.
     pub fn lv_epicardium(&self, zeta: f64, phi: f64) -> SurfacePoint {
-        let [a, _, c] = self.epi;
+        let [a, b, c] = self.epi;
         let z = self.z_of_height(zeta);
         let theta = (-z / c).clamp(-1.0, 1.0).acos();
         let (st, ct) = (theta.sin(), theta.cos());
-        let position = Point3::new(a * st * phi.cos(), a * st * phi.sin(), -c * ct);
-        let normal = Vector3::new(st * phi.cos() / a, st * phi.sin() / a, -ct / c).normalize();
+        let position = Point3::new(a * st * phi.cos(), b * st * phi.sin(), -c * ct);
+        let normal = Vector3::new(st * phi.cos() / a, st * phi.sin() / b, -ct / c).normalize();
         SurfacePoint { position, normal }
     }
 

@@ -40,7 +40,7 @@ use std::f64::consts::PI;
 pub const FAMILY_NAME: &str = "clinical";
 /// Version of this generator; bumped whenever the same seed would draw or
 /// render differently.
-pub const GENERATOR_VERSION: u32 = 1;
+pub const GENERATOR_VERSION: u32 = 2;
 
 /// How the SPECT volume is oriented.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -193,6 +193,49 @@ pub struct SpectAcquisition {
     pub cut: Option<FovCut>,
 }
 
+/// A calcified plaque: a sphere on a coronary artery's wall (CTA only).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Calcification {
+    /// Vessel name (`LAD`, `LCX`, `RCA`).
+    pub vessel: String,
+    /// Position along the centre line (0 proximal … 1 distal, by point index).
+    pub position: f64,
+    /// Angle about the vessel axis of the plaque's offset (degrees).
+    pub angle_deg: f64,
+    /// Sphere radius (mm); its centre sits on the lumen wall.
+    pub radius_mm: f64,
+    /// CT number (HU).
+    pub hu: f64,
+}
+
+/// One beam-hardening streak through the superior vena cava, in the axial plane.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Streak {
+    /// Direction of the streak line in the axial plane (degrees from +x towards +y).
+    pub angle_deg: f64,
+    /// Peak change (HU): bright (positive) or dark (negative).
+    pub amplitude_hu: f64,
+    /// Gaussian half-width across the line (σ, mm).
+    pub width_mm: f64,
+    /// Exponential fall-off along the line from the vein (mm).
+    pub decay_mm: f64,
+}
+
+/// Undiluted contrast in the superior vena cava and the streaks it throws (CTA only).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SvcContrast {
+    /// Axis (vertical) position in the axial plane (CTA world x, y, mm).
+    pub axis_xy_mm: [f64; 2],
+    /// Lowest point of the vein (CTA world z, mm); it runs up from there.
+    pub bottom_z_mm: f64,
+    /// Lumen radius (mm).
+    pub radius_mm: f64,
+    /// CT number of the contrast (HU).
+    pub hu: f64,
+    /// Streaks on every axial slice the vein crosses.
+    pub streaks: Vec<Streak>,
+}
+
 /// Everything the clinical family draws beyond [`PatientParams`]'s shared fields.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClinicalParams {
@@ -212,6 +255,10 @@ pub struct ClinicalParams {
     pub foci: Vec<Focus>,
     /// [`defect_wall_fraction`] of each of `spect.defects`, in order.
     pub defect_wall_fraction: Vec<f64>,
+    /// Coronary calcifications (0–6).
+    pub calcifications: Vec<Calcification>,
+    /// Dense contrast in the superior vena cava, with streaks (most cases).
+    pub svc: Option<SvcContrast>,
 }
 
 /// Nominal fraction of the LV wall a defect covers: its azimuthal span over
@@ -274,25 +321,40 @@ fn draw_defects(rng: &mut ChaCha8Rng, shape: &HeartShape) -> (Vec<Defect>, Vec<f
     (defects, fractions)
 }
 
-/// Volume (mm³) of the ellipsoid with semi-axes (r, r, c) below the plane `z = zb`.
-fn truncated_spheroid_volume(r: f64, c: f64, zb: f64) -> f64 {
+/// Volume (mm³) of the ellipsoid with semi-axes (a, b, c) below the plane `z = zb`.
+fn truncated_ellipsoid_volume(a: f64, b: f64, c: f64, zb: f64) -> f64 {
     let z1 = zb.min(c);
-    PI * r * r * ((z1 + c) - (z1.powi(3) + c.powi(3)) / (3.0 * c * c))
+    PI * a * b * ((z1 + c) - (z1.powi(3) + c.powi(3)) / (3.0 * c * c))
 }
 
-/// Analytic LV myocardial volume (ml) of a shape.
+/// Analytic LV myocardial volume (ml) of a shape: epicardial minus
+/// endocardial ellipsoid, both cut at the base plane.
 pub fn myocardium_ml(s: &HeartShape) -> f64 {
     let a = s.lv_epi_radius_mm;
+    let b = s.lv_epi_radius_y_mm.unwrap_or(a);
     let c = s.lv_epi_half_length_mm;
+    let w = s.lv_wall_mm;
     let zb = s.base_fraction * c;
-    (truncated_spheroid_volume(a, c, zb)
-        - truncated_spheroid_volume(a - s.lv_wall_mm, c - s.lv_apex_wall_mm, zb))
+    (truncated_ellipsoid_volume(a, b, c, zb)
+        - truncated_ellipsoid_volume(a - w, b - w, c - s.lv_apex_wall_mm, zb))
         / 1000.0
 }
 
-/// Draws the LV dimensions: (long axis, wall, apex wall, base fraction,
-/// epicardial radius, target volume, rejections).
-fn draw_lv(rng: &mut ChaCha8Rng) -> (f64, f64, f64, f64, f64, f64, u32) {
+/// The LV as drawn: long axis, wall, apex wall, base fraction, epicardial
+/// x radius, y/x radius ratio, target volume, rejected draws.
+struct LvDraw {
+    long_axis: f64,
+    wall: f64,
+    apex_wall: f64,
+    base_fraction: f64,
+    radius: f64,
+    ratio: f64,
+    target_ml: f64,
+    rejected: u32,
+}
+
+/// Draws the LV dimensions, the x radius solved for the drawn myocardial volume.
+fn draw_lv(rng: &mut ChaCha8Rng) -> LvDraw {
     let mut rejected = 0;
     loop {
         let long_axis = uniform(rng, 60.0, 110.0);
@@ -300,12 +362,18 @@ fn draw_lv(rng: &mut ChaCha8Rng) -> (f64, f64, f64, f64, f64, f64, u32) {
         let apex_wall = wall * uniform(rng, 0.65, 0.85);
         let base_fraction = uniform(rng, 0.35, 0.55);
         let target = uniform(rng, 60.0, 200.0);
+        // elliptic cross-section: septum flatter (ratio > 1) or rounder
+        let ratio = uniform(rng, 0.82, 1.22);
         let c = long_axis / (1.0 + base_fraction);
-        // a cavity of at least 8 mm radius; prolate or nearly spherical
-        let (lo, hi) = (wall + 8.0, c.min(45.0));
+        // a cavity of at least 8 mm radius on both axes; prolate or nearly spherical
+        let (lo, hi) = (
+            (wall + 8.0).max((wall + 8.0) / ratio),
+            c.min(45.0).min(c.min(45.0) / ratio),
+        );
         let volume = |a: f64| {
             myocardium_ml(&HeartShape {
                 lv_epi_radius_mm: a,
+                lv_epi_radius_y_mm: Some(a * ratio),
                 lv_epi_half_length_mm: c,
                 lv_wall_mm: wall,
                 lv_apex_wall_mm: apex_wall,
@@ -323,15 +391,16 @@ fn draw_lv(rng: &mut ChaCha8Rng) -> (f64, f64, f64, f64, f64, f64, u32) {
                     a1 = m;
                 }
             }
-            return (
+            return LvDraw {
                 long_axis,
                 wall,
                 apex_wall,
                 base_fraction,
-                0.5 * (a0 + a1),
-                target,
+                radius: 0.5 * (a0 + a1),
+                ratio,
+                target_ml: target,
                 rejected,
-            );
+            };
         }
         rejected += 1;
     }
@@ -341,6 +410,7 @@ fn draw_lv(rng: &mut ChaCha8Rng) -> (f64, f64, f64, f64, f64, f64, u32) {
 fn placeholder_shape() -> HeartShape {
     HeartShape {
         lv_epi_radius_mm: 30.0,
+        lv_epi_radius_y_mm: None,
         lv_epi_half_length_mm: 45.0,
         lv_wall_mm: 10.0,
         lv_apex_wall_mm: 8.0,
@@ -408,12 +478,12 @@ impl LvRegion {
 
     /// Epicardial point and outward normal (CTA world) at height `zeta`, azimuth `phi`.
     fn epicardium(&self, zeta: f64, phi: f64) -> (Vector3<f64>, Vector3<f64>) {
-        let [a, _, c] = self.semi;
+        let [a, b, c] = self.semi;
         let z = -c + zeta * (self.z_base + c);
         let theta = (-z / c).clamp(-1.0, 1.0).acos();
         let (st, ct) = (theta.sin(), theta.cos());
-        let p = Vector3::new(a * st * phi.cos(), a * st * phi.sin(), -c * ct);
-        let n = Vector3::new(st * phi.cos() / a, st * phi.sin() / a, -ct / c).normalize();
+        let p = Vector3::new(a * st * phi.cos(), b * st * phi.sin(), -c * ct);
+        let n = Vector3::new(st * phi.cos() / a, st * phi.sin() / b, -ct / c).normalize();
         (self.rotation * p + self.origin, self.rotation * n)
     }
 }
@@ -487,10 +557,21 @@ pub(crate) fn draw(
     spect_centre: Vector3<f64>,
 ) -> PatientParams {
     let rng = &mut stream(config.seed, Stream::Clinical, 0);
-    let (long_axis, wall, apex_wall, base_fraction, a, target_ml, rejected) = draw_lv(rng);
+    let LvDraw {
+        long_axis,
+        wall,
+        apex_wall,
+        base_fraction,
+        radius: a,
+        ratio,
+        target_ml,
+        rejected,
+    } = draw_lv(rng);
+    let b = a * ratio;
     let c = long_axis / (1.0 + base_fraction);
     let shape = HeartShape {
         lv_epi_radius_mm: a,
+        lv_epi_radius_y_mm: Some(b),
         lv_epi_half_length_mm: c,
         lv_wall_mm: wall,
         lv_apex_wall_mm: apex_wall,
@@ -566,7 +647,7 @@ pub(crate) fn draw(
     let matrix = config.cta_grid.dims[0].min(config.cta_grid.dims[1]) as f64;
     let max_slices = config.cta_grid.dims[2];
     let fov = uniform(rng, 180.0, 400.0);
-    let reach = a + shape.rv_max_thickness_mm;
+    let reach = a.max(b) + shape.rv_max_thickness_mm;
     let radius = ((0.5 * long_axis).powi(2) + reach * reach).sqrt() + 5.0;
     let tilt = heart_axis.tilt_from_body_axis_deg.to_radians();
     let z_half = 0.5 * long_axis * tilt.cos() + reach * tilt.sin();
@@ -669,7 +750,7 @@ pub(crate) fn draw(
     let lv = LvRegion {
         rotation,
         origin: heart_origin,
-        semi: [a, a, c],
+        semi: [a, b, c],
         z_base,
     };
     let touching = (rng.random::<f64>() < 0.45).then(|| {
@@ -768,6 +849,47 @@ pub(crate) fn draw(
         foci.push(push_clear(bowel, &lv, away));
     }
 
+    // CTA extras from their own stream (so they can be varied alone)
+    let extra = &mut stream(config.seed, Stream::Clinical, 1);
+    let n_calc = (extra.random::<f64>() * 7.0) as usize; // 0..=6
+    let calcifications = (0..n_calc)
+        .map(|_| Calcification {
+            vessel: ["LAD", "LCX", "RCA"][((extra.random::<f64>() * 3.0) as usize).min(2)].into(),
+            // proximal segments calcify most
+            position: uniform(extra, 0.0, 1.0).powi(2) * 0.8,
+            angle_deg: uniform(extra, 0.0, 360.0),
+            radius_mm: uniform(extra, 0.8, 2.5),
+            hu: uniform(extra, 400.0, 1200.0),
+        })
+        .collect();
+    let svc = (extra.random::<f64>() < 0.7).then(|| {
+        // right of and behind the ascending aorta, above the base
+        let root = rotation * Vector3::new(0.2 * a, 0.35 * a, z_base) + heart_origin;
+        let radius = uniform(extra, 7.0, 11.0);
+        let away = shape.aorta_radius_mm + radius + uniform(extra, 8.0, 15.0);
+        let angle = uniform(extra, 160.0, 220.0).to_radians(); // towards patient right (−x)
+        let n_streaks = 2 + (extra.random::<f64>() * 6.0) as usize;
+        SvcContrast {
+            axis_xy_mm: [root.x + away * angle.cos(), root.y + away * angle.sin()],
+            bottom_z_mm: root.z + uniform(extra, 5.0, 20.0),
+            radius_mm: radius,
+            hu: uniform(extra, 800.0, 2500.0),
+            streaks: (0..n_streaks)
+                .map(|_| Streak {
+                    angle_deg: uniform(extra, 0.0, 180.0),
+                    amplitude_hu: uniform(extra, 60.0, 300.0)
+                        * if extra.random::<f64>() < 0.5 {
+                            -1.0
+                        } else {
+                            1.0
+                        },
+                    width_mm: uniform(extra, 0.8, 3.0),
+                    decay_mm: uniform(extra, 30.0, 100.0),
+                })
+                .collect(),
+        }
+    });
+
     let clinical = ClinicalParams {
         family: FAMILY_NAME.into(),
         generator_version: GENERATOR_VERSION,
@@ -788,6 +910,8 @@ pub(crate) fn draw(
         },
         foci,
         defect_wall_fraction,
+        calcifications,
+        svc,
     };
     PatientParams {
         shape,
@@ -930,6 +1054,7 @@ mod tests {
     fn myocardium_volume_formula_matches_a_voxel_count() {
         let s = HeartShape {
             lv_epi_radius_mm: 31.0,
+            lv_epi_radius_y_mm: Some(34.0),
             lv_epi_half_length_mm: 52.0,
             lv_wall_mm: 9.0,
             lv_apex_wall_mm: 7.0,
@@ -940,8 +1065,8 @@ mod tests {
         // the endocardial truncated spheroid
         let h = 0.5;
         let zb = s.base_fraction * s.lv_epi_half_length_mm;
-        let inside = |p: &Vector3<f64>, r: f64, c: f64| {
-            (p.x / r).powi(2) + (p.y / r).powi(2) + (p.z / c).powi(2) <= 1.0 && p.z <= zb
+        let inside = |p: &Vector3<f64>, a: f64, b: f64, c: f64| {
+            (p.x / a).powi(2) + (p.y / b).powi(2) + (p.z / c).powi(2) <= 1.0 && p.z <= zb
         };
         let mut count = 0u64;
         let n = (40.0 / h) as i64;
@@ -950,7 +1075,7 @@ mod tests {
             for j in -n..=n {
                 for i in -n..=n {
                     let p = Vector3::new(i as f64 * h, j as f64 * h, k as f64 * h);
-                    if inside(&p, 31.0, 52.0) && !inside(&p, 22.0, 45.0) {
+                    if inside(&p, 31.0, 34.0, 52.0) && !inside(&p, 22.0, 25.0, 45.0) {
                         count += 1;
                     }
                 }
@@ -968,6 +1093,7 @@ mod tests {
     fn drawn_clinical_cases_respect_the_issue_ranges_and_cover_every_variant() {
         let (mut sax, mut trans, mut ffs, mut hfs, mut neg, mut pos) = (0, 0, 0, 0, 0, 0);
         let (mut touching, mut cuts, mut kinds) = (0, 0, std::collections::BTreeSet::new());
+        let (mut svc_cases, mut calcified) = (0, 0);
         for seed in 0..300 {
             for preset in [Preset::Small, Preset::Standard] {
                 let p = params(preset, seed);
@@ -1009,7 +1135,7 @@ mod tests {
                         origin: p.placement.heart_origin,
                         semi: [
                             s.lv_epi_radius_mm,
-                            s.lv_epi_radius_mm,
+                            s.lv_epi_radius_y_mm.unwrap(),
                             s.lv_epi_half_length_mm,
                         ],
                         z_base: s.base_fraction * s.lv_epi_half_length_mm,
@@ -1042,6 +1168,19 @@ mod tests {
                 cuts += cl.spect.cut.is_some() as usize;
                 assert!((8.0..=15.0).contains(&p.spect.fwhm_mm));
                 assert!((30.0..=2000.0).contains(&p.spect.peak_counts));
+                let b = s.lv_epi_radius_y_mm.unwrap();
+                assert!((0.82..=1.22).contains(&(b / s.lv_epi_radius_mm)));
+                assert!(b.min(s.lv_epi_radius_mm) >= s.lv_wall_mm + 8.0 - 1e-9);
+                assert!(cl.calcifications.len() <= 6);
+                for c in &cl.calcifications {
+                    assert!((400.0..=1200.0).contains(&c.hu) && (0.8..=2.5).contains(&c.radius_mm));
+                }
+                if let Some(svc) = &cl.svc {
+                    svc_cases += 1;
+                    assert!((800.0..=2500.0).contains(&svc.hu));
+                    assert!((2..=7).contains(&svc.streaks.len()));
+                }
+                calcified += !cl.calcifications.is_empty() as usize;
                 assert!((0.0..=0.3).contains(&p.spect.rv_uptake));
                 let total: f64 = p.spect.defects.iter().map(defect_wall_fraction).sum();
                 assert!(
@@ -1065,6 +1204,8 @@ mod tests {
             ("positive z", pos),
             ("touching focus", touching),
             ("cut slab", cuts),
+            ("SVC contrast", svc_cases),
+            ("calcified", calcified),
         ] {
             assert!(n >= 30, "{name}: only {n} of 600");
         }

@@ -3,9 +3,10 @@
 
 use super::anatomy::{Anatomy, Tissue};
 use super::blur::gaussian_blur;
+use super::clinical::Calcification;
 use super::rng::{stream, Stream};
 use crate::imaging::{Geometry, Volume};
-use nalgebra::Point3;
+use nalgebra::{Point3, Vector3};
 use rand::Rng;
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
@@ -168,10 +169,176 @@ impl Slab<'_> {
     }
 }
 
+/// Index box (inclusive lower, exclusive upper) of `geometry` covering the
+/// world box `lo..hi`, clipped to the grid; `None` when they do not meet.
+fn index_box(geometry: &Geometry, lo: [f64; 3], hi: [f64; 3]) -> Option<([usize; 3], [usize; 3])> {
+    let mut a = [f64::INFINITY; 3];
+    let mut b = [f64::NEG_INFINITY; 3];
+    for corner in 0..8 {
+        let w = Point3::new(
+            if corner & 1 == 0 { lo[0] } else { hi[0] },
+            if corner & 2 == 0 { lo[1] } else { hi[1] },
+            if corner & 4 == 0 { lo[2] } else { hi[2] },
+        );
+        let ijk = geometry.point_to_index(&w);
+        for axis in 0..3 {
+            a[axis] = a[axis].min(ijk[axis]);
+            b[axis] = b[axis].max(ijk[axis]);
+        }
+    }
+    let mut from = [0usize; 3];
+    let mut to = [0usize; 3];
+    for axis in 0..3 {
+        let n = geometry.dims[axis] as f64;
+        let (s, e) = (a[axis].floor().max(0.0), (b[axis].ceil() + 1.0).min(n));
+        if s >= e {
+            return None;
+        }
+        (from[axis], to[axis]) = (s as usize, e as usize);
+    }
+    Some((from, to))
+}
+
+/// World centre of a calcification: on the lumen wall at its position and angle.
+pub fn calcification_centre(anatomy: &Anatomy, c: &Calcification) -> Option<Point3<f64>> {
+    let vessel = anatomy.vessels().iter().find(|v| v.name == c.vessel)?;
+    let n = vessel.centreline.len();
+    if n < 3 {
+        return None;
+    }
+    let i = ((c.position * (n - 1) as f64).round() as usize).clamp(1, n - 2);
+    let t = (vessel.centreline[i + 1] - vessel.centreline[i - 1]).normalize();
+    let helper = if t.z.abs() < 0.9 {
+        Vector3::z()
+    } else {
+        Vector3::x()
+    };
+    let u = helper.cross(&t).normalize();
+    let v = t.cross(&u);
+    let psi = c.angle_deg.to_radians();
+    let h = vessel.centreline[i] + (u * psi.cos() + v * psi.sin()) * vessel.radius_mm[i];
+    Some(anatomy.heart_to_world(&h))
+}
+
+/// The clinical family's CTA-only structures painted over the rendered
+/// values with box-filter partial volume: calcified plaques, contrast in the
+/// superior vena cava (kept out of the heart's labelled regions) and the
+/// streaks it throws across each axial slice it crosses. Labels are untouched.
+fn paint_clinical(anatomy: &Anatomy, geometry: &Geometry, data: &mut [f32]) {
+    let Some(cl) = anatomy.clinical() else {
+        return;
+    };
+    let width = (geometry.spacing[0] * geometry.spacing[1] * geometry.spacing[2]).cbrt();
+    let [nx, ny, _] = geometry.dims;
+    let to_world = geometry.index_to_world();
+    for c in &cl.calcifications {
+        let Some(centre) = calcification_centre(anatomy, c) else {
+            continue;
+        };
+        let r = c.radius_mm + width;
+        let lo = [centre.x - r, centre.y - r, centre.z - r];
+        let hi = [centre.x + r, centre.y + r, centre.z + r];
+        let Some((from, to)) = index_box(geometry, lo, hi) else {
+            continue;
+        };
+        for k in from[2]..to[2] {
+            for j in from[1]..to[1] {
+                for i in from[0]..to[0] {
+                    let x = to_world.transform_point(&Point3::new(i as f64, j as f64, k as f64));
+                    let f = super::shapes::occupancy((x - centre).norm() - c.radius_mm, width);
+                    if f > 0.0 {
+                        let v = &mut data[i + nx * (j + ny * k)];
+                        *v += (f * (c.hu - *v as f64)) as f32;
+                    }
+                }
+            }
+        }
+    }
+    let Some(svc) = &cl.svc else {
+        return;
+    };
+    let [ax, ay] = svc.axis_xy_mm;
+    let vein = |x: &Point3<f64>| {
+        let radial = ((x.x - ax).powi(2) + (x.y - ay).powi(2)).sqrt();
+        (radial - svc.radius_mm).max(svc.bottom_z_mm - x.z)
+    };
+    let streaks: Vec<(f64, f64, Vector3<f64>, f64)> = svc
+        .streaks
+        .iter()
+        .map(|s| {
+            let a = s.angle_deg.to_radians();
+            (
+                s.amplitude_hu,
+                s.width_mm,
+                Vector3::new(a.cos(), a.sin(), 0.0),
+                s.decay_mm,
+            )
+        })
+        .collect();
+    let plane = nx * ny;
+    data.par_chunks_mut(plane)
+        .enumerate()
+        .for_each(|(k, slice)| {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let x = to_world.transform_point(&Point3::new(i as f64, j as f64, k as f64));
+                    if x.z < svc.bottom_z_mm - width {
+                        continue;
+                    }
+                    let v = &mut slice[i + nx * j];
+                    let d = vein(&x);
+                    let f = super::shapes::occupancy(d, width);
+                    if f > 0.0 {
+                        let dist = anatomy.distances(&x);
+                        let heart = dist
+                            .lv_region()
+                            .min(dist.rv_region())
+                            .min(dist.d[Tissue::AtriumAorta as usize]);
+                        if heart > 0.5 {
+                            *v += (f * (svc.hu - *v as f64)) as f32;
+                        }
+                    }
+                    if x.z < svc.bottom_z_mm {
+                        continue;
+                    }
+                    let r = Vector3::new(x.x - ax, x.y - ay, 0.0);
+                    let outside = r.norm() - svc.radius_mm;
+                    if outside <= 0.0 {
+                        continue;
+                    }
+                    let mut delta = 0.0;
+                    for &(amplitude, w, e, decay) in &streaks {
+                        let across = r.x * e.y - r.y * e.x;
+                        if across.abs() > 4.0 * w {
+                            continue;
+                        }
+                        delta += amplitude
+                            * (-(across * across) / (2.0 * w * w)).exp()
+                            * (-outside / decay).exp();
+                    }
+                    *v += delta as f32;
+                }
+            }
+        });
+}
+
+/// The CTA before scanner blur and noise (HU, partial volume, the clinical
+/// family's plaques, vein contrast and streaks included): the oracle tests
+/// compare with.
+pub fn clean_image(anatomy: &Anatomy, geometry: &Geometry) -> Volume<f32> {
+    let (mut data, _) = render_clean(anatomy, geometry, true);
+    paint_clinical(anatomy, geometry, &mut data);
+    Volume {
+        geometry: geometry.clone(),
+        data,
+    }
+}
+
 /// Renders the CTA (HU, integer-valued f32) and its labels on `geometry`.
 pub fn render(anatomy: &Anatomy, geometry: &Geometry, seed: u64) -> (Volume<f32>, Volume<u8>) {
     let plane = geometry.dims[0] * geometry.dims[1];
     let (mut data, labels) = render_clean(anatomy, geometry, true);
+    paint_clinical(anatomy, geometry, &mut data);
     let fwhm_to_sigma = 1.0 / (8.0f64.ln() * 2.0).sqrt();
     let sigma_mm = anatomy.contrast().psf_fwhm_mm * fwhm_to_sigma;
     gaussian_blur(

@@ -22,6 +22,11 @@ pub struct HeartShape {
     pub lv_epi_radius_mm: f64,
     /// Epicardial long semi-axis `c` (mm).
     pub lv_epi_half_length_mm: f64,
+    /// Epicardial short semi-axis along heart y (towards the anterior groove)
+    /// when the cross-section is elliptic (clinical family); absent: `a`.
+    /// The septum (at +x) then has curvature radius `b² / a` in short axis.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lv_epi_radius_y_mm: Option<f64>,
     /// Myocardial wall thickness at the equator (mm).
     pub lv_wall_mm: f64,
     /// Wall thickness at the apex (mm).
@@ -221,6 +226,7 @@ pub(crate) fn draw(
     let shape = HeartShape {
         lv_epi_radius_mm: a,
         lv_epi_half_length_mm: c,
+        lv_epi_radius_y_mm: None,
         lv_wall_mm: wall,
         lv_apex_wall_mm: wall * uniform(rng, 0.65, 0.85),
         base_fraction: uniform(rng, 0.35, 0.55),

@@ -75,6 +75,13 @@ fn push_ring(
     }
 }
 
+/// How much longer than the x radius suggests an elliptic ring is (1 for
+/// circular cross-sections), so rings keep their point spacing.
+fn widening(anatomy: &Anatomy) -> f64 {
+    let [a, b, _] = anatomy.epi_semi_axes();
+    (b / a).max(1.0)
+}
+
 /// Heights (normalised) of rings spaced about `spacing` mm along a meridian.
 fn ring_heights(anatomy: &Anatomy, spacing: f64) -> Vec<f64> {
     let dense = 2000;
@@ -129,7 +136,8 @@ fn cap(
     part: SurfacePart,
     keep: impl Fn(f64, f64) -> bool,
 ) -> Vec<TaggedPoint> {
-    let reach = anatomy.epi_semi_axes()[0] + anatomy.shape().rv_max_thickness_mm + 5.0;
+    let [a, b, _] = anatomy.epi_semi_axes();
+    let reach = a.max(b) + anatomy.shape().rv_max_thickness_mm + 5.0;
     let n = (2.0 * reach / spacing).ceil() as i64;
     let z = anatomy.z_base() - 1e-6;
     let mut out = Vec::new();
@@ -151,7 +159,7 @@ pub(crate) fn sample_cta(anatomy: &Anatomy, spacing: f64) -> (Vec<TaggedPoint>, 
     let mut rv = Vec::new();
     for &zeta in &ring_heights(anatomy, spacing) {
         let sp = anatomy.lv_epicardium(zeta, 0.0);
-        let rho = (sp.position.x.powi(2) + sp.position.y.powi(2)).sqrt();
+        let rho = (sp.position.x.powi(2) + sp.position.y.powi(2)).sqrt() * widening(anatomy);
         push_ring(&mut lv, spacing, rho, SurfacePart::LvEpicardium, |phi| {
             Some(anatomy.heart_to_world(&anatomy.lv_epicardium(zeta, phi).position))
         });
@@ -164,7 +172,7 @@ pub(crate) fn sample_cta(anatomy: &Anatomy, spacing: f64) -> (Vec<TaggedPoint>, 
     // the free wall is farther out than the epicardium: sample its parameter grid finer
     for &zeta in &ring_heights(anatomy, spacing * 0.7) {
         let sp = anatomy.lv_epicardium(zeta, 0.0);
-        let rho = (sp.position.x.powi(2) + sp.position.y.powi(2)).sqrt();
+        let rho = (sp.position.x.powi(2) + sp.position.y.powi(2)).sqrt() * widening(anatomy);
         push_ring(
             &mut rv,
             spacing * 0.7,
