@@ -489,7 +489,7 @@ fn cut_apex_or_base_lies_outside_the_spect_slab_and_the_rest_of_the_lv_inside() 
             }
         }
         assert!(centre > -0.5 && centre < nz - 0.5);
-        assert!(p.spect_labels.data.iter().any(|&l| l == 1));
+        assert!(p.spect_labels.data.contains(&1));
     }
 }
 
@@ -754,4 +754,57 @@ fn clinical_lv_surface_lies_on_the_asymmetric_epicardium_and_defects_lower_the_c
         in_defect < 0.8 * opposite,
         "{in_defect} !< 0.8 * {opposite}"
     );
+}
+
+#[derive(clap::Parser)]
+struct TestCli {
+    #[command(subcommand)]
+    command: TestCommand,
+}
+
+#[derive(clap::Subcommand)]
+enum TestCommand {
+    Phantom(phantom::cli::PhantomArgs),
+}
+
+fn run_cli(args: &[&str]) {
+    use clap::Parser;
+    let TestCommand::Phantom(a) = TestCli::parse_from(args).command;
+    phantom::cli::run(a).unwrap();
+}
+
+#[test]
+fn cohort_command_records_the_family_in_cohort_json_and_every_truth() {
+    for (family, expected) in [(Some("clinical"), Family::Clinical), (None, Family::Basic)] {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().to_str().unwrap();
+        let mut args = vec![
+            "cardiofuse",
+            "phantom",
+            "cohort",
+            "--out",
+            out,
+            "--count",
+            "2",
+            "--seed",
+            "9",
+            "--preset",
+            "small",
+            "--format",
+            "nifti",
+        ];
+        if let Some(f) = family {
+            args.extend(["--family", f]);
+        }
+        run_cli(&args);
+        let manifest: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("cohort.json")).unwrap())
+                .unwrap();
+        assert_eq!(manifest["family"].as_str(), Some(expected.name()));
+        for case in ["case_000", "case_001"] {
+            let t = Truth::load(&dir.path().join(case).join(files::TRUTH)).unwrap();
+            assert_eq!(t.config.family, expected);
+            assert_eq!(t.generator.clinical.is_some(), expected == Family::Clinical);
+        }
+    }
 }
