@@ -15,7 +15,7 @@ use cardiofuse::cancel::CancelFlag;
 use cardiofuse::imaging::{write_nifti_gz, LoadOptions};
 use cardiofuse::phantom::{self, PhantomConfig, Preset};
 use cardiofuse::pipeline::{
-    run_with, FusionOptions, NoProgress, PipelineRequest, SegmentationModels,
+    run_with, JobOptions, JobSpec, NoProgress, PipelineRequest, SegmentationModels,
 };
 use cardiofuse::segmentation::{
     segment_cta, segment_spect, ModelPool, Models, ModelsConfig, OrtRuntime, SegmentOptions,
@@ -112,10 +112,11 @@ fn main() {
     let request = PipelineRequest {
         cta_volume: dir.path().join("cta.nii.gz"),
         spect_volume: dir.path().join("spect.nii.gz"),
-        options: FusionOptions {
+        options: JobSpec::parse(JobOptions {
             truth: Some(Box::new(p.truth.clone())),
-            ..FusionOptions::default()
-        },
+            ..JobOptions::default()
+        })
+        .expect("default options with a truth"),
         output_dir: out,
         load_options: LoadOptions::default(),
         job_id: "bench".into(),

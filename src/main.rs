@@ -21,11 +21,15 @@ struct Cli {
 enum Command {
     /// Run the HTTP service.
     Serve(Config),
-    /// Write the OpenAPI document (default openapi/openapi.json).
+    /// Write the OpenAPI document (default openapi/openapi.json) and the
+    /// JSON Schema of report.json (default openapi/report.schema.json).
     Openapi {
         /// Output file; `-` writes to stdout.
         #[arg(long, default_value = cardiofuse::service::openapi::OPENAPI_PATH)]
         out: PathBuf,
+        /// Output file of the report.json schema; `-` writes to stdout.
+        #[arg(long, default_value = cardiofuse::pipeline::job_report::REPORT_SCHEMA_PATH)]
+        report_schema: PathBuf,
     },
     /// Registers a source point file onto a target point file (fine registration).
     Register(cardiofuse::registration::cli::RegisterArgs),
@@ -48,7 +52,13 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(config) => serve(config),
-        Command::Openapi { out } => write_openapi(&out),
+        Command::Openapi { out, report_schema } => {
+            write_text(&out, &cardiofuse::service::openapi::document_json()?)?;
+            write_text(
+                &report_schema,
+                &cardiofuse::pipeline::job_report::report_schema_json()?,
+            )
+        }
         Command::Register(args) => cardiofuse::registration::cli::run(args),
         Command::Phantom(args) => cardiofuse::phantom::cli::run(args),
         Command::Landmarks(args) => cardiofuse::landmarks::cli::run(args),
@@ -72,8 +82,7 @@ fn serve(config: Config) -> anyhow::Result<()> {
     })
 }
 
-fn write_openapi(out: &std::path::Path) -> anyhow::Result<()> {
-    let text = cardiofuse::service::openapi::document_json()?;
+fn write_text(out: &std::path::Path, text: &str) -> anyhow::Result<()> {
     if out.as_os_str() == "-" {
         print!("{text}");
         return Ok(());

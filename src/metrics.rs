@@ -254,7 +254,7 @@ pub fn groove_centre_error(
 }
 
 /// Distribution of nearest-neighbour distances (mm).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct SurfaceResidual {
     /// Mean.
     pub mean_mm: f64,
@@ -312,7 +312,7 @@ pub struct Truth<'a> {
 }
 
 /// The paper's four figures for one registration, plus correspondence MPE.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct PaperMetrics {
     /// MPE (mm), formula 15.
     pub mpe_mm: f64,

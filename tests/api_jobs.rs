@@ -97,6 +97,8 @@ async fn scanner_job_runs_to_success_with_artifacts_matching_the_oracle() {
         names,
         [
             "displacement.nii.gz",
+            "fused_preview.png",
+            "report.html",
             "report.json",
             "spect_on_cta.nii.gz",
             "transform.json",
@@ -115,7 +117,7 @@ async fn scanner_job_runs_to_success_with_artifacts_matching_the_oracle() {
     let t: Value =
         serde_json::from_slice(&artifact_bytes(&app, &id, "transform.json").await).unwrap();
     assert_eq!(
-        t["spect_to_cta_matrix"],
+        t["linear_part_spect_to_cta"],
         json!([
             [1.0, 0.0, 0.0, 0.0],
             [0.0, 1.0, 0.0, 0.0],
@@ -125,6 +127,7 @@ async fn scanner_job_runs_to_success_with_artifacts_matching_the_oracle() {
     );
     let report: Value =
         serde_json::from_slice(&artifact_bytes(&app, &id, "report.json").await).unwrap();
+    common::assert_report_matches_schema(&report);
     assert_eq!(report["method"], "scanner");
     assert_eq!(report["overlap"]["fraction"], 1.0);
     app.stop().await;
@@ -149,11 +152,12 @@ async fn manual_matrix_moves_the_spect_by_the_given_translation() {
     );
     let t: Value =
         serde_json::from_slice(&artifact_bytes(&app, &id, "transform.json").await).unwrap();
-    assert_eq!(t["spect_to_cta_matrix"][0][3], 5.0);
-    assert_eq!(t["cta_to_spect_matrix"][0][3], -5.0);
-    assert_eq!(t["cta_to_spect_matrix"][1][3], 3.0);
+    assert_eq!(t["linear_part_spect_to_cta"][0][3], 5.0);
+    assert_eq!(t["linear_part_cta_to_spect"][0][3], -5.0);
+    assert_eq!(t["linear_part_cta_to_spect"][1][3], 3.0);
     let report: Value =
         serde_json::from_slice(&artifact_bytes(&app, &id, "report.json").await).unwrap();
+    common::assert_report_matches_schema(&report);
     let cmp = &report["comparisons"][0];
     assert_eq!(cmp["method"], "scanner");
     assert!((cmp["max_difference_mm"].as_f64().unwrap() - 34f64.sqrt()).abs() < 1e-9);

@@ -100,7 +100,7 @@ STATE="$(poll "$LOCATION")"
 echo "e2e: job $JOB succeeded"
 
 curl -fsS "$BASE/v1/jobs/$JOB/artifacts" >"$WORK/artifacts.json"
-[ "$(jq '.items | length' "$WORK/artifacts.json")" -eq 5 ] || fail "expected 5 artifacts"
+[ "$(jq '.items | length' "$WORK/artifacts.json")" -eq 7 ] || fail "expected 7 artifacts"
 jq -c '.items[]' "$WORK/artifacts.json" | while read -r a; do
   name="$(jq -r .name <<<"$a")"; want="$(jq -r .sha256 <<<"$a")"
   curl -fsS -D "$WORK/$name.headers" -o "$WORK/$name" "$BASE$(jq -r .href <<<"$a")" || fail "download $name"

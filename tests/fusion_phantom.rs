@@ -117,10 +117,10 @@ fn phantom_fusion_writes_every_output_and_finds_the_defect_territory() {
     };
     let record = TransformRecord::new(
         "truth",
-        &Similarity::identity(),
+        Some(&Similarity::identity()),
         &p.spect_to_cta,
         serde_json::json!({}),
-        diagnostics,
+        Some(diagnostics),
         Some((
             "displacement.nii.gz",
             &fused.field,

@@ -3,14 +3,15 @@
 //! coarse → fine registration → fusion → every artifact, scored against the
 //! phantom's truth.
 
+mod common;
 mod segmentation_support;
 
 use cardiofuse::cancel::CancelFlag;
 use cardiofuse::imaging::{read_nifti, write_nifti_gz, LoadOptions};
 use cardiofuse::phantom::{self, PhantomConfig, Preset};
 use cardiofuse::pipeline::{
-    run_with, FusionOptions, NoProgress, PipelineError, PipelineOutput, PipelineRequest,
-    SegmentationModels,
+    run_with, JobOptions, JobSpec, MethodName, NoProgress, PipelineError, PipelineOutput,
+    PipelineRequest, SegmentationModels,
 };
 use cardiofuse::segmentation::{ModelPool, ModelsConfig, OrtRuntime};
 use segmentation_support::{model_dir, ort_library};
@@ -39,13 +40,13 @@ fn write_phantom(dir: &Path, seed: u64) -> phantom::Truth {
     p.truth
 }
 
-fn request(dir: &Path, options: FusionOptions, out: &str) -> PipelineRequest {
+fn request(dir: &Path, options: JobOptions, out: &str) -> PipelineRequest {
     let output_dir = dir.join(out);
     std::fs::create_dir_all(&output_dir).unwrap();
     PipelineRequest {
         cta_volume: dir.join("cta.nii.gz"),
         spect_volume: dir.join("spect.nii.gz"),
-        options,
+        options: JobSpec::parse(options).unwrap(),
         output_dir,
         load_options: LoadOptions::default(),
         job_id: "test-job".into(),
@@ -71,11 +72,11 @@ fn bcpd_job_on_an_unseen_phantom_writes_every_artifact_and_meets_the_truth() {
     let models = models(lib);
     let dir = tempfile::tempdir().unwrap();
     let truth = write_phantom(dir.path(), phantom::cohort_case_seed(3, 1));
-    let options = FusionOptions {
-        method: "bcpd++".into(),
-        compare_methods: vec!["icp".into()],
+    let options = JobOptions {
+        method: Some(MethodName::BcpdPlusPlus),
+        compare_methods: vec![MethodName::Icp],
         truth: Some(Box::new(truth.clone())),
-        ..FusionOptions::default()
+        ..JobOptions::default()
     };
     let req = request(dir.path(), options, "out");
     let out = run_with(&req, &models, &NoProgress, &CancelFlag::new()).unwrap();
@@ -175,6 +176,7 @@ fn bcpd_job_on_an_unseen_phantom_writes_every_artifact_and_meets_the_truth() {
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(req.output_dir.join("report.json")).unwrap())
             .unwrap();
+    common::assert_report_matches_schema(&report);
     eprintln!("fusion: {}", report["fusion"]);
     eprintln!("registration: {}", report["registration"]["diagnostics"]);
     assert_eq!(report["method"], "bcpd++");
@@ -190,14 +192,14 @@ fn without_coarse_the_fine_method_starts_from_world_positions_and_says_so() {
     let models = models(lib);
     let dir = tempfile::tempdir().unwrap();
     let truth = write_phantom(dir.path(), phantom::cohort_case_seed(3, 0));
-    let with = FusionOptions {
-        method: "icp".into(),
+    let with = JobOptions {
+        method: Some(MethodName::Icp),
         truth: Some(Box::new(truth.clone())),
-        interpolation: cardiofuse::imaging::Interpolation::Trilinear,
-        ..FusionOptions::default()
+        interpolation: Some(cardiofuse::imaging::Interpolation::Trilinear),
+        ..JobOptions::default()
     };
-    let without = FusionOptions {
-        coarse_registration: false,
+    let without = JobOptions {
+        coarse_registration: Some(false),
         ..with.clone()
     };
     let a = run_with(
@@ -216,6 +218,10 @@ fn without_coarse_the_fine_method_starts_from_world_positions_and_says_so() {
     .unwrap();
     assert!(!b.stage_seconds.iter().any(|(s, _)| s == "coarse"));
     assert!(!b.artifacts.iter().any(|f| f.name == "landmarks.ply"));
+    for out in ["a", "b"] {
+        let text = std::fs::read(dir.path().join(out).join("report.json")).unwrap();
+        common::assert_report_matches_schema(&serde_json::from_slice(&text).unwrap());
+    }
     let ae_with = metric(&a, "registration.truth_ae");
     let ae_without = metric(&b, "registration.truth_ae");
     eprintln!("icp AE with coarse {ae_with:.1}°, without {ae_without:.1}°");
@@ -225,7 +231,7 @@ fn without_coarse_the_fine_method_starts_from_world_positions_and_says_so() {
 #[test]
 fn automatic_methods_without_models_fail_with_the_reason() {
     let dir = tempfile::tempdir().unwrap();
-    let req = request(dir.path(), FusionOptions::default(), "out");
+    let req = request(dir.path(), JobOptions::default(), "out");
     let err = run_with(
         &req,
         &SegmentationModels::Unavailable("ORT_DYLIB_PATH points nowhere".into()),

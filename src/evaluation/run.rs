@@ -5,12 +5,12 @@ use super::case::{CaseData, CohortCase};
 use super::dice::{dice_of_sorted, pulled_label_voxels};
 use super::results::ResultRow;
 use crate::cancel::CancelFlag;
-use crate::landmarks::cli::LandmarkStageParams;
 use crate::metrics::PaperMetrics;
 use crate::pipeline::automatic::{
-    fine_source, fine_target, landmark_params, landmarks_and_coarse, method_after_coarse,
-    register_fine, segment, CoarseStage,
+    fine_source, fine_target, landmarks_and_coarse, method_after_coarse, register_fine, segment,
+    CoarseStage,
 };
+use crate::pipeline::LandmarkStageParams;
 use crate::registration::{Method, Similarity};
 use crate::segmentation::{ModelPool, Models, SurfaceOptions, SPECT_LV_LABEL};
 use rayon::prelude::*;
@@ -50,7 +50,7 @@ impl Default for EvaluationSettings {
             with_coarse: true,
             without_coarse: true,
             surface: SurfaceOptions::default(),
-            landmarks: landmark_params(None).unwrap_or_default(),
+            landmarks: LandmarkStageParams::from_job_json(None).unwrap_or_default(),
             dice: true,
             given_params: Default::default(),
         }

@@ -46,7 +46,7 @@ pub struct DisplacementGrid {
 }
 
 /// How well the sampled field inverts the registration: `|T(x + d(x)) − x|` (mm).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct InverseConsistency {
     /// Largest error at the grid nodes (where `d` was solved for).
     pub nodes_max_mm: f64,

@@ -32,7 +32,7 @@ impl Default for FusionOptions {
 }
 
 /// Wall times of the fusion steps (s).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct FusionTimings {
     /// Sampling and inverting the transform on the field grid.
     pub field_s: f64,

@@ -44,7 +44,7 @@ pub struct StageTiming {
 }
 
 /// A model or component version used by the job.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ModelVersion {
     /// Model name (e.g. `cta-lv-rv-unet`).
     pub name: String,

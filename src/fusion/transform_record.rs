@@ -1,9 +1,12 @@
 //! `transform.json`: every part of the fused transform, direction in every name.
 //!
 //! The job's whole map is `spect_to_cta = fine ∘ coarse`: the coarse
-//! similarity is applied to SPECT first, then the fine registration (which was
-//! estimated on the coarse-aligned SPECT cloud). Matrices are 4×4 homogeneous,
-//! row-major nested arrays, LPS mm.
+//! similarity is applied to SPECT first, then the method's own transform
+//! (the fine registration, estimated on the coarse-aligned SPECT cloud).
+//! `scanner` and `manual` have no coarse stage (`coarse_similarity_spect_to_cta`
+//! is `null`) and their own transform is one linear stage (the identity, the
+//! given matrix); they have no `diagnostics` (`null`). Every method writes this
+//! one shape. Matrices are 4×4 homogeneous, row-major nested arrays, LPS mm.
 
 use super::field::{DisplacementGrid, InverseConsistency};
 use super::FusionError;
@@ -65,11 +68,14 @@ pub struct FieldRecord {
 pub struct TransformRecord {
     /// How to read the rest.
     pub convention: String,
-    /// Fine method whose result was fused (`icp`, …, `bcpd++`, `scanner`, `manual`).
+    /// Method whose result was fused (`icp`, …, `bcpd++`, `scanner`, `manual`).
     pub method: String,
-    /// Coarse landmark similarity, SPECT → CTA (applied first).
-    pub coarse_similarity_spect_to_cta: SimilarityRecord,
-    /// Fine chain, SPECT(coarse-aligned) → CTA, stages in application order.
+    /// Coarse landmark similarity, SPECT → CTA (applied first); the identity
+    /// when an automatic job ran without the coarse stage, `null` for
+    /// `scanner` and `manual`.
+    pub coarse_similarity_spect_to_cta: Option<SimilarityRecord>,
+    /// The method's own chain, SPECT(coarse-aligned) → CTA, stages in
+    /// application order (`scanner`: the identity; `manual`: the matrix).
     pub fine_stages_spect_to_cta: Vec<StageRecord>,
     /// Product of the fine chain's linear stages.
     pub fine_linear_spect_to_cta: RowMajor4,
@@ -83,10 +89,10 @@ pub struct TransformRecord {
     pub is_linear: bool,
     /// The dense field written for this map, if any.
     pub displacement_field_cta_to_spect: Option<FieldRecord>,
-    /// Method parameters as submitted.
+    /// Method parameters, every default filled in (`{}` for `scanner` and `manual`).
     pub parameters: serde_json::Value,
-    /// The fine registration's diagnostics.
-    pub diagnostics: Diagnostics,
+    /// The fine registration's diagnostics; `null` for `scanner` and `manual`.
+    pub diagnostics: Option<Diagnostics>,
 }
 
 /// The whole SPECT→CTA map: coarse first, then fine.
@@ -95,20 +101,24 @@ pub fn full_spect_to_cta(coarse: &Similarity, fine: &Transform) -> Transform {
 }
 
 impl TransformRecord {
-    /// Builds the record of `fine ∘ coarse`; `field` is the dense field written
-    /// as `field_file` (usually `displacement.nii.gz`).
+    /// Builds the record of `fine ∘ coarse` (`fine` alone without a coarse
+    /// stage); `field` is the dense field written as `field_file` (usually
+    /// `displacement.nii.gz`).
     ///
     /// # Errors
     /// [`FusionError::NotInvertible`] when the linear part is singular.
     pub fn new(
         method: &str,
-        coarse: &Similarity,
+        coarse: Option<&Similarity>,
         fine: &Transform,
         parameters: serde_json::Value,
-        diagnostics: Diagnostics,
+        diagnostics: Option<Diagnostics>,
         field: Option<(&str, &DisplacementGrid, &InverseConsistency)>,
     ) -> Result<Self, FusionError> {
-        let full = full_spect_to_cta(coarse, fine);
+        let full = match coarse {
+            Some(coarse) => full_spect_to_cta(coarse, fine),
+            None => fine.clone(),
+        };
         let linear = full.linear_part();
         let inverse = super::itk_tfm::linear_part_cta_to_spect(&full)?;
         let stages = fine
@@ -135,7 +145,7 @@ impl TransformRecord {
                          whole map = fine o coarse (coarse applied first)"
                 .to_string(),
             method: method.to_string(),
-            coarse_similarity_spect_to_cta: SimilarityRecord {
+            coarse_similarity_spect_to_cta: coarse.map(|coarse| SimilarityRecord {
                 scale: coarse.scale,
                 rotation: std::array::from_fn(|r| std::array::from_fn(|c| coarse.rotation[(r, c)])),
                 translation_mm: [
@@ -144,7 +154,7 @@ impl TransformRecord {
                     coarse.translation.z,
                 ],
                 matrix: rows(&coarse.to_matrix()),
-            },
+            }),
             fine_stages_spect_to_cta: stages,
             fine_linear_spect_to_cta: rows(&fine.linear_part()),
             displacement_models_spect_to_cta: models,
@@ -210,10 +220,10 @@ mod tests {
             .then(Transform::displacement(Arc::new(Shift)));
         let rec = TransformRecord::new(
             "bcpd++",
-            &coarse,
+            Some(&coarse),
             &fine,
             serde_json::json!({"beta": 2.0}),
-            diagnostics(),
+            Some(diagnostics()),
             None,
         )
         .unwrap();
@@ -242,5 +252,29 @@ mod tests {
             json["displacement_models_spect_to_cta"][0]["kind"],
             "constant"
         );
+    }
+
+    #[test]
+    fn a_given_matrix_is_its_own_stage_without_coarse_or_diagnostics() {
+        let mut m = Matrix4::identity();
+        m[(0, 3)] = 5.0;
+        let rec = TransformRecord::new(
+            "manual",
+            None,
+            &Transform::linear(m),
+            serde_json::json!({}),
+            None,
+            None,
+        )
+        .unwrap();
+        assert!(rec.is_linear && rec.coarse_similarity_spect_to_cta.is_none());
+        assert_eq!(rec.linear_part_spect_to_cta[0][3], 5.0);
+        assert_eq!(rec.linear_part_cta_to_spect[0][3], -5.0);
+        assert_eq!(
+            rec.fine_stages_spect_to_cta,
+            vec![StageRecord::Linear { matrix: rows(&m) }]
+        );
+        let json = serde_json::to_value(&rec).unwrap();
+        assert!(json["diagnostics"].is_null() && json["coarse_similarity_spect_to_cta"].is_null());
     }
 }

@@ -18,9 +18,6 @@ pub fn problem(slug: &str, title: &str, status: u16, detail: &str) -> Value {
 pub fn from_pipeline_error(e: &PipelineError, stage: Option<&str>) -> Value {
     let stage = stage.unwrap_or("start");
     match e {
-        PipelineError::InvalidRequest(msg) => {
-            problem("invalid-request", "Invalid job request", 422, msg)
-        }
         PipelineError::SingularTransform { .. } => problem(
             "singular-transform",
             "Transform not invertible",

@@ -14,7 +14,7 @@ use super::JobState;
 use crate::cancel::CancelFlag;
 use crate::config::Config;
 use crate::imaging::LoadOptions;
-use crate::pipeline::{PipelineError, PipelineOutput, PipelineRequest, Progress};
+use crate::pipeline::{JobSpec, PipelineError, PipelineOutput, PipelineRequest, Progress};
 use crate::store::artifacts::ArtifactRecord;
 use crate::store::blobs::{fsync_dir, sha256_file};
 use crate::store::clock::now_ms;
@@ -357,7 +357,8 @@ impl JobSystem {
                 ),
             ));
         }
-        let options = match serde_json::from_value(job.request["options"].clone()) {
+        // the spec was checked at submission; reading it back runs the same parse
+        let options = match serde_json::from_value::<JobSpec>(job.request["options"].clone()) {
             Ok(o) => o,
             Err(e) => {
                 return Some(AttemptEnd::Failed {

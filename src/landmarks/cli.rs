@@ -2,14 +2,15 @@
 //! SPECT → CTA similarity from point files, as JSON (for debugging and
 //! external evaluation), optionally with the debug picture.
 
-use super::cta::{self, CtaLandmarks, CtaParams};
-use super::spect::{self, SpectLandmarks, SpectParams};
+use super::cta::{self, CtaLandmarks};
+use super::spect::{self, SpectLandmarks};
 use crate::metrics::{surface_residual, SurfaceResidual};
+use crate::pipeline::LandmarkStageParams;
 use crate::pointcloud::read_points;
-use crate::registration::coarse::{coarse_register, CoarseParams, CoarseRegistration};
+use crate::registration::coarse::{coarse_register, CoarseRegistration};
 use anyhow::Context;
 use nalgebra::Point3;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::path::PathBuf;
 
 /// Arguments of `cardiofuse landmarks`.
@@ -38,18 +39,6 @@ pub struct LandmarksArgs {
     /// any field omitted takes its default.
     #[arg(long)]
     pub params: Option<String>,
-}
-
-/// Settings of the landmark and coarse stages together.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LandmarkStageParams {
-    /// CTA landmark settings.
-    pub cta: CtaParams,
-    /// SPECT landmark settings.
-    pub spect: SpectParams,
-    /// Coarse registration settings.
-    pub coarse: CoarseParams,
 }
 
 /// What the command writes.

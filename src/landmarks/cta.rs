@@ -65,6 +65,19 @@ pub struct CtaParams {
     pub search: SearchParams,
 }
 
+impl CtaParams {
+    /// Checks every bound [`detect`] needs, without any cloud (a job is
+    /// refused at submission rather than failing at its landmark stage).
+    ///
+    /// # Errors
+    /// [`LandmarkError::InvalidParameter`] naming the field.
+    pub fn check(&self) -> Result<(), LandmarkError> {
+        check_positive("contact_distance_mm", self.contact_distance_mm)?;
+        check_positive("offset_fraction", self.offset_fraction)?;
+        self.search.check()
+    }
+}
+
 impl Default for CtaParams {
     fn default() -> Self {
         CtaParams {
@@ -143,8 +156,7 @@ pub fn detect(
 ) -> Result<CtaLandmarks, LandmarkError> {
     validate_cloud(lv, "cta-lv", MIN_POINTS)?;
     validate_cloud(rv, "cta-rv", MIN_POINTS)?;
-    check_positive("contact_distance_mm", params.contact_distance_mm)?;
-    check_positive("offset_fraction", params.offset_fraction)?;
+    params.check()?;
     let lv_tree = KdTree::new(lv).map_err(|source| LandmarkError::InvalidCloud {
         cloud: "cta-lv",
         source,

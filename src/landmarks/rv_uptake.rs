@@ -39,6 +39,28 @@ pub struct UptakeCueParams {
     pub radial_step_mm: f64,
 }
 
+impl UptakeCueParams {
+    /// Checks the settings' bounds without an image.
+    ///
+    /// # Errors
+    /// [`LandmarkError::InvalidParameter`] naming the field.
+    pub fn check(&self) -> Result<(), LandmarkError> {
+        super::check_positive("step_deg", self.step_deg)?;
+        super::check_positive("radial_step_mm", self.radial_step_mm)?;
+        if self.outer_reach_mm.is_nan()
+            || self.outer_reach_mm <= self.inner_gap_mm
+            || self.window_deg.is_nan()
+            || self.window_deg < 0.0
+        {
+            return Err(LandmarkError::InvalidParameter {
+                name: "outer_reach_mm",
+                reason: "must exceed inner_gap_mm (and window_deg must be ≥ 0)".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
 impl Default for UptakeCueParams {
     fn default() -> Self {
         UptakeCueParams {
@@ -96,18 +118,7 @@ pub fn septum_from_rv_uptake(
     axis: &LongAxis,
     params: &UptakeCueParams,
 ) -> Result<UptakeCue, LandmarkError> {
-    super::check_positive("step_deg", params.step_deg)?;
-    super::check_positive("radial_step_mm", params.radial_step_mm)?;
-    if params.outer_reach_mm.is_nan()
-        || params.outer_reach_mm <= params.inner_gap_mm
-        || params.window_deg.is_nan()
-        || params.window_deg < 0.0
-    {
-        return Err(LandmarkError::InvalidParameter {
-            name: "outer_reach_mm",
-            reason: "must exceed inner_gap_mm (and window_deg must be ≥ 0)".into(),
-        });
-    }
+    params.check()?;
     let d = -axis.apex_direction; // apex → base
     let e1 = any_orthogonal(&d);
     let e2 = d.cross(&e1);

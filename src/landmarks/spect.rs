@@ -126,6 +126,31 @@ pub struct SpectParams {
     pub search: SearchParams,
 }
 
+impl SpectParams {
+    /// Checks every bound [`detect`] needs, without any cloud or image (a job
+    /// is refused at submission rather than failing at its landmark stage).
+    ///
+    /// # Errors
+    /// [`LandmarkError::InvalidParameter`] naming the field.
+    pub fn check(&self) -> Result<(), LandmarkError> {
+        check_positive("denoise_sigma", self.denoise_sigma)?;
+        check_positive("dedup_grid_mm", self.dedup_grid_mm)?;
+        check_positive("rotation_step_deg", self.rotation_step_deg)?;
+        check_positive("plane_offset_fraction", self.plane_offset_fraction)?;
+        check_positive("plane_tolerance_mm", self.plane_tolerance_mm)?;
+        if self.denoise_neighbours == 0 {
+            return Err(LandmarkError::InvalidParameter {
+                name: "denoise_neighbours",
+                reason: "must be ≥ 1".into(),
+            });
+        }
+        match &self.septum {
+            SeptumCue::RvUptake { params } => params.check(),
+            SeptumCue::Anatomy | SeptumCue::Direction { .. } => Ok(()),
+        }
+    }
+}
+
 impl Default for SpectParams {
     fn default() -> Self {
         SpectParams {
@@ -219,17 +244,7 @@ fn detect_impl(
     params: &SpectParams,
 ) -> Result<SpectLandmarks, LandmarkError> {
     validate_cloud(lv, "spect-lv", MIN_POINTS)?;
-    check_positive("denoise_sigma", params.denoise_sigma)?;
-    check_positive("dedup_grid_mm", params.dedup_grid_mm)?;
-    check_positive("rotation_step_deg", params.rotation_step_deg)?;
-    check_positive("plane_offset_fraction", params.plane_offset_fraction)?;
-    check_positive("plane_tolerance_mm", params.plane_tolerance_mm)?;
-    if params.denoise_neighbours == 0 {
-        return Err(LandmarkError::InvalidParameter {
-            name: "denoise_neighbours",
-            reason: "must be ≥ 1".into(),
-        });
-    }
+    params.check()?;
 
     let kept = denoise(lv, params.denoise_neighbours, params.denoise_sigma)?;
     validate_cloud(&kept, "spect-lv (denoised)", MIN_POINTS)?;

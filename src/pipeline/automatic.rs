@@ -2,17 +2,17 @@
 //! ONNX Runtime) → epicardial surfaces → landmarks → coarse similarity → fine
 //! registration → fusion on the CTA grid.
 //!
-//! Each stage is a plain function so that the job runner ([`super::run_with`])
+//! Each stage is a plain function so that the job runner (`automatic_job`)
 //! and the cohort evaluation call the same code. All points are LPS mm: CTA
 //! points in CTA world, SPECT points in SPECT world; every transform maps
 //! SPECT world → CTA world.
 
+use super::spec::LandmarkStageParams;
 use super::PipelineError;
 use crate::cancel::CancelFlag;
 use crate::imaging::Volume;
-use crate::landmarks::cli::LandmarkStageParams;
 use crate::landmarks::cta::CtaLandmarks;
-use crate::landmarks::spect::{SeptumCue, SpectLandmarks};
+use crate::landmarks::spect::SpectLandmarks;
 use crate::landmarks::{cta as cta_landmarks, spect as spect_landmarks};
 use crate::metrics::{surface_residual, PaperMetrics, SurfaceResidual};
 use crate::phantom::Truth;
@@ -24,51 +24,6 @@ use crate::segmentation::{
 };
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
-
-/// Settings of the automatic chain besides the fine method (the job body's
-/// `segmentation`, `landmarks` and `coarse_registration` fields).
-#[derive(Debug, Clone, PartialEq)]
-pub struct ChainSettings {
-    /// Surface extraction from the label masks.
-    pub surface: SurfaceOptions,
-    /// Landmark and coarse-registration settings.
-    pub landmarks: LandmarkStageParams,
-    /// Run landmarks + coarse registration (`false`: the fine method starts
-    /// from the studies' world positions, the paper's Table 2 ablation).
-    pub coarse: bool,
-}
-
-impl Default for ChainSettings {
-    fn default() -> Self {
-        ChainSettings {
-            surface: SurfaceOptions::default(),
-            landmarks: landmark_params(None).unwrap_or_default(),
-            coarse: true,
-        }
-    }
-}
-
-/// Landmark settings from the job's `landmarks` object. The SPECT septum cue
-/// defaults to the RV free-wall uptake in the SPECT image (the cue that meets
-/// the coarse targets on the phantom cohort; docs/landmarks.md) unless
-/// `spect.septum` is given.
-///
-/// # Errors
-/// [`PipelineError::InvalidRequest`] naming the bad field.
-pub fn landmark_params(
-    raw: Option<&serde_json::Value>,
-) -> Result<LandmarkStageParams, PipelineError> {
-    let empty = serde_json::json!({});
-    let raw = raw.unwrap_or(&empty);
-    let mut params: LandmarkStageParams = serde_json::from_value(raw.clone())
-        .map_err(|e| PipelineError::InvalidRequest(format!("landmarks: {e}")))?;
-    if raw.pointer("/spect/septum").is_none() {
-        params.spect.septum = SeptumCue::RvUptake {
-            params: Default::default(),
-        };
-    }
-    Ok(params)
-}
 
 /// Both segmentations.
 #[derive(Debug, Clone)]
@@ -321,7 +276,7 @@ pub fn register_fine(
 }
 
 /// Truth-free quality of a registration.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct FitQuality {
     /// Registered SPECT surface → nearest CTA surface point (mm).
     pub surface_residual: SurfaceResidual,
@@ -459,19 +414,5 @@ mod tests {
         }
         let q = fit_quality(&r.spect_to_cta, &source, &target, None).unwrap();
         assert!(q.surface_residual.max_mm < 1e-6 && q.landmark_residual_mm.is_none());
-    }
-
-    #[test]
-    fn landmark_settings_default_to_the_rv_uptake_cue_unless_given() {
-        let p = landmark_params(None).unwrap();
-        assert!(matches!(p.spect.septum, SeptumCue::RvUptake { .. }));
-        let given = serde_json::json!({"spect": {"septum": {"cue": "anatomy"}}});
-        let p = landmark_params(Some(&given)).unwrap();
-        assert_eq!(p.spect.septum, SeptumCue::Anatomy);
-        let typo = serde_json::json!({"spect": {"septumm": 1}});
-        assert!(matches!(
-            landmark_params(Some(&typo)),
-            Err(PipelineError::InvalidRequest(_))
-        ));
     }
 }

@@ -349,6 +349,10 @@ impl Registrar for CluReg {
         "clureg"
     }
 
+    fn check_params(&self) -> Result<(), RegistrationError> {
+        self.validate()
+    }
+
     fn register(
         &self,
         source: &[Point3<f64>],

@@ -34,6 +34,24 @@ pub struct CoarseParams {
     pub scale_limit: f64,
 }
 
+impl CoarseParams {
+    /// Checks the settings' bounds: a `scale_limit` below 1 (or not finite)
+    /// would refuse every scale, which is a setting error, not a finding.
+    ///
+    /// # Errors
+    /// [`RegistrationError::InvalidParameter`] naming the field.
+    pub fn check(&self) -> Result<(), RegistrationError> {
+        if self.scale_limit.is_finite() && self.scale_limit >= 1.0 {
+            Ok(())
+        } else {
+            Err(RegistrationError::InvalidParameter {
+                name: "scale_limit",
+                reason: format!("must be finite and ≥ 1 (got {})", self.scale_limit),
+            })
+        }
+    }
+}
+
 impl Default for CoarseParams {
     fn default() -> Self {
         CoarseParams {

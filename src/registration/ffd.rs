@@ -643,6 +643,10 @@ impl Registrar for Ffd {
         "ffd"
     }
 
+    fn check_params(&self) -> Result<(), RegistrationError> {
+        self.validate()
+    }
+
     fn register(
         &self,
         source: &[Point3<f64>],

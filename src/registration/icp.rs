@@ -49,7 +49,7 @@ pub(crate) struct LoopSettings {
 }
 
 impl LoopSettings {
-    fn check(&self) -> Result<(), RegistrationError> {
+    pub(crate) fn check(&self) -> Result<(), RegistrationError> {
         if self.max_iterations == 0 {
             return Err(invalid("max_iterations", "must be at least 1"));
         }
@@ -249,6 +249,10 @@ impl Icp {
 impl Registrar for Icp {
     fn name(&self) -> &'static str {
         "icp"
+    }
+
+    fn check_params(&self) -> Result<(), RegistrationError> {
+        self.settings().check()
     }
 
     fn register(

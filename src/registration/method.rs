@@ -93,6 +93,14 @@ impl Method {
         }
     }
 
+    /// Checks the parameters' bounds without any cloud ([`Registrar::check_params`]).
+    ///
+    /// # Errors
+    /// [`RegistrationError::InvalidParameter`] naming the field.
+    pub fn check_params(&self) -> Result<(), RegistrationError> {
+        self.registrar().check_params()
+    }
+
     /// The registrar that runs this method.
     pub fn registrar(&self) -> Box<dyn Registrar> {
         match self {

@@ -27,7 +27,7 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 /// What a registration run reports besides its transform.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Diagnostics {
     /// Method name as accepted by the API and CLI (`icp`, `bcpd++`, …).
     pub method: String,
@@ -100,6 +100,14 @@ pub enum RegistrationError {
 pub trait Registrar: Send + Sync {
     /// The method's API name (`icp`, `sicp`, `cpd-rigid`, `cpd-affine`, `clureg`, `ffd`, `bcpd++`).
     fn name(&self) -> &'static str;
+
+    /// Checks the parameters' bounds without any cloud, so that a job with a
+    /// bad value is refused when it is submitted rather than failing at its
+    /// register stage; [`Registrar::register`] runs the same check.
+    ///
+    /// # Errors
+    /// [`RegistrationError::InvalidParameter`] naming the field.
+    fn check_params(&self) -> Result<(), RegistrationError>;
 
     /// Registers `source` onto `target`, polling `cancel` inside its loops.
     ///

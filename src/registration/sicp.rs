@@ -57,6 +57,31 @@ impl Default for Sicp {
 }
 
 impl Sicp {
+    fn loop_settings(&self) -> LoopSettings {
+        LoopSettings {
+            max_iterations: self.max_iterations,
+            tolerance: self.tolerance,
+            trim_fraction: self.trim_fraction,
+            max_correspondence_distance: self.max_correspondence_distance,
+        }
+    }
+
+    /// The scale settings' bounds that hold whatever the clouds.
+    fn check_scale_settings(&self) -> Result<(), RegistrationError> {
+        if !(self.scale_margin >= 0.0 && self.scale_margin.is_finite()) {
+            return Err(invalid("scale_margin", "must be finite and ≥ 0"));
+        }
+        let bad = |b: Option<f64>| b.is_some_and(|v| !(v > 0.0 && v.is_finite()));
+        let crossed = matches!((self.scale_min, self.scale_max), (Some(a), Some(b)) if a > b);
+        if bad(self.scale_min) || bad(self.scale_max) || crossed {
+            return Err(invalid(
+                "scale_min/scale_max",
+                "need 0 < scale_min ≤ scale_max",
+            ));
+        }
+        Ok(())
+    }
+
     /// The scale interval used for `source` → `target`.
     ///
     /// # Errors
@@ -69,9 +94,7 @@ impl Sicp {
         source: &[Point3<f64>],
         target: &[Point3<f64>],
     ) -> Result<(f64, f64), RegistrationError> {
-        if !(self.scale_margin >= 0.0 && self.scale_margin.is_finite()) {
-            return Err(invalid("scale_margin", "must be finite and ≥ 0"));
-        }
+        self.check_scale_settings()?;
         let (lo, hi) = match (self.scale_min, self.scale_max) {
             (Some(a), Some(b)) => (a, b),
             (a, b) => {
@@ -111,6 +134,11 @@ impl Registrar for Sicp {
         "sicp"
     }
 
+    fn check_params(&self) -> Result<(), RegistrationError> {
+        self.loop_settings().check()?;
+        self.check_scale_settings()
+    }
+
     fn register(
         &self,
         source: &[Point3<f64>],
@@ -120,15 +148,14 @@ impl Registrar for Sicp {
         pointcloud::validate(source, "source", 3)?;
         pointcloud::validate(target, "target", 3)?;
         let (lo, hi) = self.scale_bounds(source, target)?;
-        let settings = LoopSettings {
-            max_iterations: self.max_iterations,
-            tolerance: self.tolerance,
-            trim_fraction: self.trim_fraction,
-            max_correspondence_distance: self.max_correspondence_distance,
-        };
-        register_with_fit(self.name(), settings, source, target, cancel, |m| {
-            m.fit_similarity_bounded(lo, hi)
-        })
+        register_with_fit(
+            self.name(),
+            self.loop_settings(),
+            source,
+            target,
+            cancel,
+            |m| m.fit_similarity_bounded(lo, hi),
+        )
     }
 }
 

@@ -14,7 +14,7 @@ use std::collections::HashMap;
 
 /// How surface point clouds are extracted.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SurfaceOptions {
     /// Points kept after uniform downsampling (at most this many; 0 keeps all).
     pub target_points: usize,

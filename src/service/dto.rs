@@ -1,9 +1,8 @@
 //! Request and response bodies of the API (what the OpenAPI document shows).
 
 use super::error::Problem;
-use crate::imaging::Interpolation;
 use crate::jobs::JobState;
-use crate::pipeline::FusionOptions;
+use crate::pipeline::{JobOptions, JobSpec};
 use crate::store::artifacts::ArtifactRecord;
 use crate::store::clock::rfc3339;
 use crate::store::jobs::{JobMetric, JobRecord};
@@ -121,65 +120,86 @@ impl From<StudyRecord> for Study {
     }
 }
 
-/// `POST /v1/jobs` body: the two studies and the pipeline options.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+/// `POST /v1/jobs` body: the two studies and, beside them, the job options
+/// ([`JobOptions`]: method, parameters, comparisons, …). Unknown keys are refused.
+#[derive(Debug, Clone, Serialize)]
 pub struct SubmitJob {
     /// The CTA study (modality `CT`): the fixed image whose grid the result uses.
     pub cta_study_id: Uuid,
     /// The SPECT study (modality `NM`): the moving image.
     pub spect_study_id: Uuid,
-    /// Registration method (`GET /v1/methods`); default `bcpd++`.
-    #[serde(default)]
-    pub method: Option<String>,
-    /// Row-major 4×4 SPECT→CTA matrix, LPS mm (method `manual`).
-    #[serde(default)]
-    pub spect_to_cta_matrix: Option<[[f64; 4]; 4]>,
-    /// Parameters of the fine method, each optional (docs/registration.md).
-    #[serde(default)]
-    #[schema(value_type = Object)]
-    pub params: serde_json::Map<String, serde_json::Value>,
-    /// Further methods to run on the same inputs and compare in `report.json`
-    /// and the job metrics (automatic ones with their default parameters).
-    #[serde(default)]
-    pub compare_methods: Vec<String>,
-    /// `cubic_bspline` (default), `trilinear` or `nearest`.
-    #[serde(default)]
-    #[schema(value_type = Option<String>, example = "cubic_bspline")]
-    pub interpolation: Option<Interpolation>,
-    /// Automatic methods: landmarks + coarse registration first (default true).
-    #[serde(default)]
-    pub coarse_registration: Option<bool>,
-    /// Automatic methods: `{"target_points": 4000, "smoothing_voxels": 1.0}`.
-    #[serde(default)]
-    #[schema(value_type = Option<Object>)]
-    pub surface: Option<crate::segmentation::SurfaceOptions>,
-    /// Automatic methods: landmark and coarse settings (docs/landmarks.md).
-    #[serde(default)]
-    #[schema(value_type = Option<Object>)]
-    pub landmarks: Option<serde_json::Value>,
-    /// Automatic methods: a phantom's `truth.json`, to report MPE, AE, MGE
-    /// and GCE against its ground truth.
-    #[serde(default)]
-    #[schema(value_type = Option<Object>)]
-    pub truth: Option<Box<crate::phantom::Truth>>,
+    /// What to compute, checked by [`crate::pipeline::JobSpec::parse`].
+    #[serde(flatten)]
+    pub options: JobOptions,
 }
 
-impl SubmitJob {
-    /// The pipeline options this body asks for.
-    pub fn options(&self) -> FusionOptions {
-        let d = FusionOptions::default();
-        FusionOptions {
-            method: self.method.clone().unwrap_or(d.method),
-            spect_to_cta_matrix: self.spect_to_cta_matrix,
-            params: self.params.clone(),
-            compare_methods: self.compare_methods.clone(),
-            interpolation: self.interpolation.unwrap_or(d.interpolation),
-            coarse_registration: self.coarse_registration.unwrap_or(d.coarse_registration),
-            surface: self.surface.unwrap_or(d.surface),
-            landmarks: self.landmarks.clone(),
-            truth: self.truth.clone(),
-        }
+impl<'de> Deserialize<'de> for SubmitJob {
+    // by hand: serde's `deny_unknown_fields` does not combine with `flatten`,
+    // so the ids are taken out and the rest must be exactly a `JobOptions`
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error as _;
+        let mut body = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
+        let mut id = |field: &'static str| -> Result<Uuid, D::Error> {
+            let value = body
+                .remove(field)
+                .ok_or_else(|| D::Error::missing_field(field))?;
+            serde_json::from_value(value).map_err(|e| D::Error::custom(format!("{field}: {e}")))
+        };
+        let cta_study_id = id("cta_study_id")?;
+        let spect_study_id = id("spect_study_id")?;
+        let options =
+            JobOptions::deserialize(serde_json::Value::Object(body)).map_err(D::Error::custom)?;
+        Ok(SubmitJob {
+            cta_study_id,
+            spect_study_id,
+            options,
+        })
+    }
+}
+
+impl utoipa::PartialSchema for SubmitJob {
+    // `JobOptions`' object with the two ids added: one closed object, as the
+    // body is parsed (an `allOf` would inherit `additionalProperties: false`
+    // and refuse the ids)
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{KnownFormat, Object, Schema, SchemaFormat, Type};
+        use utoipa::openapi::RefOr;
+        let RefOr::T(Schema::Object(mut body)) = <JobOptions as utoipa::PartialSchema>::schema()
+        else {
+            return <JobOptions as utoipa::PartialSchema>::schema();
+        };
+        let id = |description: &str| {
+            Object::builder()
+                .schema_type(Type::String)
+                .format(Some(SchemaFormat::KnownFormat(KnownFormat::Uuid)))
+                .description(Some(description))
+                .into()
+        };
+        body.properties.insert(
+            "cta_study_id".into(),
+            id("The CTA study (modality `CT`): the fixed image whose grid the result uses."),
+        );
+        body.properties.insert(
+            "spect_study_id".into(),
+            id("The SPECT study (modality `NM`): the moving image."),
+        );
+        body.required = vec!["cta_study_id".into(), "spect_study_id".into()];
+        body.description = Some(
+            "`POST /v1/jobs` body: the two studies and, beside them, the job options (`JobOptions`). Unknown keys are refused."
+                .into(),
+        );
+        RefOr::T(Schema::Object(body))
+    }
+}
+
+impl ToSchema for SubmitJob {
+    fn schemas(
+        schemas: &mut Vec<(
+            String,
+            utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>,
+        )>,
+    ) {
+        <JobOptions as ToSchema>::schemas(schemas);
     }
 }
 
@@ -238,8 +258,8 @@ pub struct Job {
     pub max_attempts: u32,
     /// A cancel was requested.
     pub cancel_requested: bool,
-    /// The pipeline options.
-    pub options: FusionOptions,
+    /// The job options as the job runs them: every default filled in.
+    pub options: JobOptions,
     /// Per-stage wall times of the successful attempt.
     pub stage_timings: Vec<StageTiming>,
     /// Recorded figures (stage timings, overlap, later accuracy).
@@ -263,7 +283,12 @@ pub struct Job {
 impl Job {
     /// Builds the API view of a job and its metrics.
     pub fn new(j: JobRecord, metrics: Vec<JobMetric>) -> Self {
-        let options = serde_json::from_value(j.request["options"].clone()).unwrap_or_default();
+        let stored = &j.request["options"];
+        // rows written before the typed spec show in its canonical form too
+        let options = serde_json::from_value::<JobSpec>(stored.clone())
+            .map(|spec| spec.to_options())
+            .or_else(|_| serde_json::from_value(stored.clone()))
+            .unwrap_or_default();
         let stage_timings = metrics
             .iter()
             .filter_map(|m| {

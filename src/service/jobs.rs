@@ -150,23 +150,20 @@ pub async fn submit_job(
 ) -> Result<Response, AppError> {
     let key = idempotency_key(&headers)?;
     let Json(body) = body?;
-    let options = body.options();
-    pipeline::validate(&options).map_err(|e| match e {
-        pipeline::PipelineError::InvalidRequest(msg) => AppError::unprocessable(msg),
-        other => AppError::unprocessable(other.to_string()),
-    })?;
-    if pipeline::needs_models(&options) {
+    // the one check of the options: the stored spec is run as it is read back
+    let spec = pipeline::JobSpec::parse(body.options).map_err(|e| AppError::unprocessable(e.0))?;
+    let method = spec.method();
+    if spec.needs_models() {
         if let Some(pipeline::SegmentationModels::Unavailable(why)) = state.models.as_deref() {
             return Err(AppError::unavailable(format!(
-                "method `{}` needs the segmentation models, which are not loaded: {why}",
-                options.method
+                "method `{method}` needs the segmentation models, which are not loaded: {why}"
             )));
         }
     }
     let request = serde_json::json!({
         "cta_study_id": body.cta_study_id,
         "spect_study_id": body.spect_study_id,
-        "options": options,
+        "options": spec,
     });
     let request = canonical(&request);
     let request_sha256 = hex::encode(Sha256::digest(canonical_text(&request).as_bytes()));
@@ -180,7 +177,7 @@ pub async fn submit_job(
     };
     match state.store.submit_job(new, now_ms()).await? {
         Submission::Created(job) => {
-            tracing::info!(job = %job.id, method = %options.method, "job queued");
+            tracing::info!(job = %job.id, method = %method, "job queued");
             state.jobs.job_submitted(job.id);
             Ok(accepted(job_view(&state, job).await?, false))
         }

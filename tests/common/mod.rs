@@ -260,3 +260,20 @@ pub fn files_under(dir: &Path) -> Vec<PathBuf> {
     out.sort();
     out
 }
+
+/// Checks a job's `report.json` against the committed `openapi/report.schema.json`
+/// (a drift test holds that file equal to the one the code generates).
+pub fn assert_report_matches_schema(report: &Value) {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/report.schema.json");
+    let schema: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let validator = jsonschema::validator_for(&schema).unwrap();
+    let errors: Vec<String> = validator
+        .iter_errors(report)
+        .map(|e| format!("{e} (at {})", e.instance_path()))
+        .collect();
+    assert!(
+        errors.is_empty(),
+        "report.json does not match openapi/report.schema.json:\n{}",
+        errors.join("\n")
+    );
+}

@@ -512,6 +512,10 @@ impl Registrar for Bcpd {
         "bcpd++"
     }
 
+    fn check_params(&self) -> Result<(), RegistrationError> {
+        self.validate()
+    }
+
     fn register(
         &self,
         source: &[Point3<f64>],

@@ -50,9 +50,27 @@ impl Default for CpdAffine {
     }
 }
 
+impl CpdAffine {
+    fn settings(&self) -> EmSettings {
+        EmSettings {
+            w: self.w,
+            max_iterations: self.max_iterations,
+            tolerance: self.tolerance,
+            sigma2: self.sigma2,
+            kdtree_sigma_fraction: self.kdtree_sigma_fraction,
+            kdtree_epsilon: self.kdtree_epsilon,
+            cluster_cell_fraction: self.cluster_cell_fraction,
+        }
+    }
+}
+
 impl Registrar for CpdAffine {
     fn name(&self) -> &'static str {
         "cpd-affine"
+    }
+
+    fn check_params(&self) -> Result<(), RegistrationError> {
+        self.settings().check()
     }
 
     fn register(
@@ -61,18 +79,15 @@ impl Registrar for CpdAffine {
         target: &[Point3<f64>],
         cancel: &CancelFlag,
     ) -> Result<Registration, RegistrationError> {
-        let settings = EmSettings {
-            w: self.w,
-            max_iterations: self.max_iterations,
-            tolerance: self.tolerance,
-            sigma2: self.sigma2,
-            kdtree_sigma_fraction: self.kdtree_sigma_fraction,
-            kdtree_epsilon: self.kdtree_epsilon,
-            cluster_cell_fraction: self.cluster_cell_fraction,
-        };
-        register_em(self.name(), &settings, source, target, cancel, 4, |m| {
-            m.fit_affine()
-        })
+        register_em(
+            self.name(),
+            &self.settings(),
+            source,
+            target,
+            cancel,
+            4,
+            |m| m.fit_affine(),
+        )
     }
 }
 

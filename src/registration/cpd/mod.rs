@@ -49,7 +49,7 @@ const CLUSTER_MIN_GAIN: f64 = 2.0;
 const SIGMA2_FLOOR: f64 = 1e-14;
 
 impl EmSettings {
-    fn check(&self) -> Result<(), RegistrationError> {
+    pub(crate) fn check(&self) -> Result<(), RegistrationError> {
         if !(0.0..1.0).contains(&self.w) {
             return Err(invalid("w", "outlier weight must lie in [0, 1)"));
         }

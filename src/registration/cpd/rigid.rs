@@ -74,6 +74,10 @@ impl Registrar for CpdRigid {
         "cpd-rigid"
     }
 
+    fn check_params(&self) -> Result<(), RegistrationError> {
+        self.settings().check()
+    }
+
     fn register(
         &self,
         source: &[Point3<f64>],
