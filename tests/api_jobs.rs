@@ -504,3 +504,93 @@ async fn job_listing_filters_by_state_and_pages() {
     assert_eq!(s, 400);
     app.stop().await;
 }
+
+/// Regression: registration, landmark and surface values out of range were
+/// accepted at submission and failed the job at its stage; the typed spec
+/// refuses them with a 422 and no job is created.
+#[tokio::test]
+async fn out_of_range_settings_are_refused_at_submission_not_at_run_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = TestApp::start_in(dir.path(), |c| c.max_concurrent_jobs = 0).await;
+    let (cta, spect) = app.upload_pair().await;
+    let cases = [
+        (
+            json!({"method": "bcpd", "compare_methods": ["icp"]}),
+            "unknown method `bcpd`",
+        ),
+        (
+            json!({"method": "icp", "compare_methods": ["nope"]}),
+            "unknown method `nope`",
+        ),
+        (
+            json!({"method": "icp", "params": {"max_iterations": 0}}),
+            "max_iterations",
+        ),
+        (
+            json!({"method": "bcpd++", "params": {"omega": 1.5}}),
+            "omega",
+        ),
+        (
+            json!({"method": "icp", "landmarks": {"spect": {"denoise_neighbours": 0}}}),
+            "landmarks.spect: invalid parameter denoise_neighbours",
+        ),
+        (
+            json!({"method": "icp", "landmarks": {"coarse": {"scale_limit": 0.5}}}),
+            "scale_limit",
+        ),
+        (
+            json!({"method": "icp", "landmarks": {"cta": {"contact_distance": 3}}}),
+            "contact_distance",
+        ),
+        (
+            json!({"method": "icp", "surface": {"target_pionts": 100}}),
+            "target_pionts",
+        ),
+        (
+            json!({"method": "icp", "surface": {"smoothing_voxels": 1e9}}),
+            "smoothing_voxels",
+        ),
+    ];
+    for (options, needle) in cases {
+        let mut body = options.clone();
+        body["cta_study_id"] = json!(cta);
+        body["spect_study_id"] = json!(spect);
+        let r = app.submit(&body, None).await;
+        assert_eq!(r.status().as_u16(), 422, "{body}");
+        assert_eq!(r.headers()["content-type"], "application/problem+json");
+        let p: Value = r.json().await.unwrap();
+        let detail = p["detail"].as_str().unwrap_or_default();
+        assert!(detail.contains(needle), "{body} -> {p}");
+    }
+    let (_, list) = app.get_json("/v1/jobs").await;
+    assert_eq!(list["items"].as_array().unwrap().len(), 0, "{list}");
+    app.stop().await;
+}
+
+/// The stored spec is the canonical form: `GET /v1/jobs/{id}` shows every
+/// parameter with its default, and the same body with explicit defaults
+/// replays the same job.
+#[tokio::test]
+async fn a_job_shows_the_spec_it_runs_with_every_default_filled_in() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = TestApp::start_in(dir.path(), |c| c.max_concurrent_jobs = 0).await;
+    let (cta, spect) = app.upload_pair().await;
+    let body = json!({"cta_study_id": cta, "spect_study_id": spect, "method": "icp", "params": {"max_iterations": 7}});
+    let r = app.submit(&body, Some("spec-1")).await;
+    assert_eq!(r.status().as_u16(), 202);
+    let job: Value = r.json().await.unwrap();
+    let options = &job["options"];
+    assert_eq!(options["method"], "icp");
+    assert_eq!(options["params"]["max_iterations"], 7);
+    assert!(options["params"]["tolerance"].is_number(), "{options}");
+    assert_eq!(options["coarse_registration"], true);
+    assert_eq!(options["landmarks"]["spect"]["septum"]["cue"], "rv_uptake");
+    // the canonical form, sent back as a body, is the same job
+    let mut again = options.clone();
+    again["cta_study_id"] = json!(cta);
+    again["spect_study_id"] = json!(spect);
+    let r = app.submit(&again, Some("spec-1")).await;
+    assert_eq!(r.status().as_u16(), 202);
+    assert_eq!(r.headers()["idempotent-replayed"], "true");
+    app.stop().await;
+}
