@@ -7,14 +7,14 @@
 //!
 //! - `scanner` (the studies share a frame of reference, as on a hybrid
 //!   SPECT/CT: the world geometry is the registration) and `manual` (a
-//!   user-supplied SPECT→CTA matrix): one `transform` stage ([`fixed`]);
+//!   user-supplied SPECT→CTA matrix): one `transform` stage (`fixed`);
 //! - the automatic methods (`icp`, `sicp`, `cpd-rigid`, `cpd-affine`,
 //!   `clureg`, `ffd`, `bcpd++`): `segment` → `surfaces` → `landmarks` →
 //!   `coarse` → `register` → `compare` ([`automatic`] holds the stages,
 //!   `automatic_job` runs them for a job).
 //!
-//! Both hand a [`source::Registered`] to the one resampling
-//! ([`crate::fusion::fuse`]) and the one artifacts writer ([`outputs`]),
+//! Both hand a `source::Registered` to the one resampling
+//! ([`crate::fusion::fuse`]) and the one artifacts writer (`outputs`),
 //! which writes the same `transform.json` ([`crate::fusion::transform_record`])
 //! and `report.json` ([`job_report`]) for every method. Stages report
 //! progress through [`Progress`] and poll a [`CancelFlag`]; every artifact is

@@ -220,7 +220,8 @@ async fn job_survives_server_restart() {
     assert_eq!(job["attempts"], 2);
     let (s, list) = app.get_json(&format!("/v1/jobs/{id}/artifacts")).await;
     assert_eq!(s, 200);
-    assert_eq!(list["items"].as_array().unwrap().len(), 5);
+    // a scanner job's 7 artifacts (docs/jobs.md, "One job path")
+    assert_eq!(list["items"].as_array().unwrap().len(), 7);
     let events = app
         .client
         .get(app.url(&format!("/v1/jobs/{id}/events")))

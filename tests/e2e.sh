@@ -139,7 +139,7 @@ curl -fsS "$BASE/v1/jobs/$AUTO" >"$WORK/auto_job.json"
 jq -e '[.metrics[] | select(.name == "registration.truth_ae" and .value < 15)] | length == 1' "$WORK/auto_job.json" >/dev/null \
   || fail "automatic job: apex angle against the truth missing or above 15 degrees: $(jq -c .metrics "$WORK/auto_job.json")"
 mkdir -p "$WORK/auto"
-for name in spect_on_cta.nii.gz displacement.nii.gz transform.tfm report.html polar_map.png; do
+for name in spect_on_cta.nii.gz displacement.nii.gz transform.tfm report.html report.json polar_map.png; do
   curl -fsS -o "$WORK/auto/$name" "$BASE/v1/jobs/$AUTO/artifacts/$name" || fail "download $name of the automatic job"
 done
 "$PY" - "$WORK" <<'PYEOF' || fail "automatic job outputs do not open with the CTA geometry"
@@ -153,6 +153,19 @@ assert disp.shape[3:] == (1, 3) and disp.header.get_intent()[0] == "vector", (di
 print("e2e: automatic job outputs open with the CTA geometry")
 PYEOF
 echo "e2e: automatic job $AUTO succeeded ($(jq -r '[.metrics[] | select(.name | startswith("registration.truth")) | "\(.name)=\(.value|.*100|round/100)"] | join(" ")' "$WORK/auto_job.json"))"
+# both jobs' report.json against the committed schema (the Rust tests always check
+# it; here only where a Python jsonschema is installed)
+if python3 -c "import jsonschema" 2>/dev/null; then
+  python3 - "$WORK" openapi/report.schema.json <<'PYEOF' || fail "a report.json does not match openapi/report.schema.json"
+import json, sys, jsonschema
+work, schema = sys.argv[1], json.load(open(sys.argv[2]))
+for path in (f"{work}/report.json", f"{work}/auto/report.json"):
+    jsonschema.Draft202012Validator(schema).validate(json.load(open(path)))
+print("e2e: scanner and automatic report.json match openapi/report.schema.json")
+PYEOF
+else
+  echo "e2e: report.json schema check SKIPPED (no python3 jsonschema; the Rust tests check it)"
+fi
 
 # --- crash: a queued job survives kill -9 of a process that accepted it
 kill -TERM "$PID"; wait "$PID" || fail "SIGTERM did not stop the server cleanly"
