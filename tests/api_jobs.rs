@@ -97,6 +97,8 @@ async fn scanner_job_runs_to_success_with_artifacts_matching_the_oracle() {
         names,
         [
             "displacement.nii.gz",
+            "fused_preview.png",
+            "report.html",
             "report.json",
             "spect_on_cta.nii.gz",
             "transform.json",
@@ -115,7 +117,7 @@ async fn scanner_job_runs_to_success_with_artifacts_matching_the_oracle() {
     let t: Value =
         serde_json::from_slice(&artifact_bytes(&app, &id, "transform.json").await).unwrap();
     assert_eq!(
-        t["spect_to_cta_matrix"],
+        t["linear_part_spect_to_cta"],
         json!([
             [1.0, 0.0, 0.0, 0.0],
             [0.0, 1.0, 0.0, 0.0],
@@ -125,6 +127,7 @@ async fn scanner_job_runs_to_success_with_artifacts_matching_the_oracle() {
     );
     let report: Value =
         serde_json::from_slice(&artifact_bytes(&app, &id, "report.json").await).unwrap();
+    common::assert_report_matches_schema(&report);
     assert_eq!(report["method"], "scanner");
     assert_eq!(report["overlap"]["fraction"], 1.0);
     app.stop().await;
@@ -149,11 +152,12 @@ async fn manual_matrix_moves_the_spect_by_the_given_translation() {
     );
     let t: Value =
         serde_json::from_slice(&artifact_bytes(&app, &id, "transform.json").await).unwrap();
-    assert_eq!(t["spect_to_cta_matrix"][0][3], 5.0);
-    assert_eq!(t["cta_to_spect_matrix"][0][3], -5.0);
-    assert_eq!(t["cta_to_spect_matrix"][1][3], 3.0);
+    assert_eq!(t["linear_part_spect_to_cta"][0][3], 5.0);
+    assert_eq!(t["linear_part_cta_to_spect"][0][3], -5.0);
+    assert_eq!(t["linear_part_cta_to_spect"][1][3], 3.0);
     let report: Value =
         serde_json::from_slice(&artifact_bytes(&app, &id, "report.json").await).unwrap();
+    common::assert_report_matches_schema(&report);
     let cmp = &report["comparisons"][0];
     assert_eq!(cmp["method"], "scanner");
     assert!((cmp["max_difference_mm"].as_f64().unwrap() - 34f64.sqrt()).abs() < 1e-9);
@@ -498,5 +502,95 @@ async fn job_listing_filters_by_state_and_pages() {
     assert!(p2["next_cursor"].is_null());
     let (s, _) = app.get_json("/v1/jobs?state=done").await;
     assert_eq!(s, 400);
+    app.stop().await;
+}
+
+/// Regression: registration, landmark and surface values out of range were
+/// accepted at submission and failed the job at its stage; the typed spec
+/// refuses them with a 422 and no job is created.
+#[tokio::test]
+async fn out_of_range_settings_are_refused_at_submission_not_at_run_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = TestApp::start_in(dir.path(), |c| c.max_concurrent_jobs = 0).await;
+    let (cta, spect) = app.upload_pair().await;
+    let cases = [
+        (
+            json!({"method": "bcpd", "compare_methods": ["icp"]}),
+            "unknown method `bcpd`",
+        ),
+        (
+            json!({"method": "icp", "compare_methods": ["nope"]}),
+            "unknown method `nope`",
+        ),
+        (
+            json!({"method": "icp", "params": {"max_iterations": 0}}),
+            "max_iterations",
+        ),
+        (
+            json!({"method": "bcpd++", "params": {"omega": 1.5}}),
+            "omega",
+        ),
+        (
+            json!({"method": "icp", "landmarks": {"spect": {"denoise_neighbours": 0}}}),
+            "landmarks.spect: invalid parameter denoise_neighbours",
+        ),
+        (
+            json!({"method": "icp", "landmarks": {"coarse": {"scale_limit": 0.5}}}),
+            "scale_limit",
+        ),
+        (
+            json!({"method": "icp", "landmarks": {"cta": {"contact_distance": 3}}}),
+            "contact_distance",
+        ),
+        (
+            json!({"method": "icp", "surface": {"target_pionts": 100}}),
+            "target_pionts",
+        ),
+        (
+            json!({"method": "icp", "surface": {"smoothing_voxels": 1e9}}),
+            "smoothing_voxels",
+        ),
+    ];
+    for (options, needle) in cases {
+        let mut body = options.clone();
+        body["cta_study_id"] = json!(cta);
+        body["spect_study_id"] = json!(spect);
+        let r = app.submit(&body, None).await;
+        assert_eq!(r.status().as_u16(), 422, "{body}");
+        assert_eq!(r.headers()["content-type"], "application/problem+json");
+        let p: Value = r.json().await.unwrap();
+        let detail = p["detail"].as_str().unwrap_or_default();
+        assert!(detail.contains(needle), "{body} -> {p}");
+    }
+    let (_, list) = app.get_json("/v1/jobs").await;
+    assert_eq!(list["items"].as_array().unwrap().len(), 0, "{list}");
+    app.stop().await;
+}
+
+/// The stored spec is the canonical form: `GET /v1/jobs/{id}` shows every
+/// parameter with its default, and the same body with explicit defaults
+/// replays the same job.
+#[tokio::test]
+async fn a_job_shows_the_spec_it_runs_with_every_default_filled_in() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = TestApp::start_in(dir.path(), |c| c.max_concurrent_jobs = 0).await;
+    let (cta, spect) = app.upload_pair().await;
+    let body = json!({"cta_study_id": cta, "spect_study_id": spect, "method": "icp", "params": {"max_iterations": 7}});
+    let r = app.submit(&body, Some("spec-1")).await;
+    assert_eq!(r.status().as_u16(), 202);
+    let job: Value = r.json().await.unwrap();
+    let options = &job["options"];
+    assert_eq!(options["method"], "icp");
+    assert_eq!(options["params"]["max_iterations"], 7);
+    assert!(options["params"]["tolerance"].is_number(), "{options}");
+    assert_eq!(options["coarse_registration"], true);
+    assert_eq!(options["landmarks"]["spect"]["septum"]["cue"], "rv_uptake");
+    // the canonical form, sent back as a body, is the same job
+    let mut again = options.clone();
+    again["cta_study_id"] = json!(cta);
+    again["spect_study_id"] = json!(spect);
+    let r = app.submit(&again, Some("spec-1")).await;
+    assert_eq!(r.status().as_u16(), 202);
+    assert_eq!(r.headers()["idempotent-replayed"], "true");
     app.stop().await;
 }
