@@ -154,18 +154,15 @@ print("e2e: automatic job outputs open with the CTA geometry")
 PYEOF
 echo "e2e: automatic job $AUTO succeeded ($(jq -r '[.metrics[] | select(.name | startswith("registration.truth")) | "\(.name)=\(.value|.*100|round/100)"] | join(" ")' "$WORK/auto_job.json"))"
 # both jobs' report.json against the committed schema (the Rust tests always check
-# it; here only where a Python jsonschema is installed)
-if python3 -c "import jsonschema" 2>/dev/null; then
-  python3 - "$WORK" openapi/report.schema.json <<'PYEOF' || fail "a report.json does not match openapi/report.schema.json"
+# it; here with the test venv's jsonschema)
+"$PY" -c "import jsonschema" || fail "$PY has no jsonschema (scripts/setup.sh installs it)"
+"$PY" - "$WORK" openapi/report.schema.json <<'PYEOF' || fail "a report.json does not match openapi/report.schema.json"
 import json, sys, jsonschema
 work, schema = sys.argv[1], json.load(open(sys.argv[2]))
 for path in (f"{work}/report.json", f"{work}/auto/report.json"):
     jsonschema.Draft202012Validator(schema).validate(json.load(open(path)))
 print("e2e: scanner and automatic report.json match openapi/report.schema.json")
 PYEOF
-else
-  echo "e2e: report.json schema check SKIPPED (no python3 jsonschema; the Rust tests check it)"
-fi
 
 # --- crash: a queued job survives kill -9 of a process that accepted it
 kill -TERM "$PID"; wait "$PID" || fail "SIGTERM did not stop the server cleanly"
