@@ -4,13 +4,14 @@
 
 mod segmentation_support;
 
-use cardiofuse::phantom::Preset;
+use cardiofuse::imaging::{Geometry, Volume};
+use cardiofuse::phantom::{self, cohort_case_seed, PhantomConfig, Preset};
 use cardiofuse::segmentation::card::{sha256_hex, CardError};
 use cardiofuse::segmentation::dataset::LabelledCase;
 use cardiofuse::segmentation::evaluate::dice;
 use cardiofuse::segmentation::{
     segment_cta, segment_spect, ModelPool, Models, ModelsConfig, OrtRuntime, RuntimeError,
-    SegmentOptions, CTA_LV_LABEL, CTA_RV_LABEL, SPECT_LV_LABEL,
+    SegmentOptions, SegmentationError, CTA_LV_LABEL, CTA_RV_LABEL, SPECT_LV_LABEL,
 };
 use segmentation_support::{model_dir, ort_library};
 
@@ -102,4 +103,112 @@ fn pool_lends_independent_sessions_to_concurrent_workers() {
     // same input, same model: both workers agree exactly
     assert_eq!(results[0], results[1]);
     assert!(results[0] > 0);
+}
+
+/// The anatomy of small-preset cohort-3 case `index` (never used in training),
+/// rendered on a grid of `dims` × `spacing` mm whose index axes point along
+/// `direction` (columns, LPS), placed so that the LV centre sits at `offset` mm from
+/// the grid centre. Returns the CTA and its truth labels.
+fn study_on(
+    index: u64,
+    dims: [usize; 3],
+    spacing: [f64; 3],
+    direction: nalgebra::Matrix3<f64>,
+    offset: [f64; 3],
+) -> (Volume<f32>, Volume<u8>) {
+    let seed = cohort_case_seed(3, index);
+    let p = phantom::generate(&PhantomConfig::preset(Preset::Small, seed)).unwrap();
+    let lv_centre = nalgebra::Vector3::from(p.truth.landmarks.cta.lv_centre_mm);
+    // grid centre = origin + D · diag(spacing) · (dims − 1)/2
+    let half = nalgebra::Vector3::from(std::array::from_fn::<f64, 3, _>(|a| {
+        0.5 * (dims[a] as f64 - 1.0) * spacing[a]
+    }));
+    let centre = lv_centre - nalgebra::Vector3::from(offset);
+    let origin = centre - direction * half;
+    let g = Geometry::new(dims, spacing, [origin.x, origin.y, origin.z], direction).unwrap();
+    phantom::cta::render(&p.anatomy, &g, seed)
+}
+
+fn cta_dice(models: &mut Models, cta: &Volume<f32>, truth: &Volume<u8>) -> (f64, f64) {
+    let seg = segment_cta(cta, models, &SegmentOptions::default()).unwrap();
+    assert_eq!(seg.labels.geometry, cta.geometry);
+    let lv = dice(&seg.labels.data, &truth.data, CTA_LV_LABEL).unwrap();
+    let rv = dice(&seg.labels.data, &truth.data, CTA_RV_LABEL).unwrap();
+    (lv, rv)
+}
+
+fn models() -> Option<Models> {
+    let lib = ort_library()?;
+    let cfg = config(lib);
+    let runtime = OrtRuntime::load(cfg.ort_dylib_path.as_deref()).unwrap();
+    Some(Models::load(&runtime, &cfg).unwrap())
+}
+
+/// The slice-centred window (204.8 mm) missed a heart 110 mm off centre in a 400 mm
+/// field; the localiser finds it.
+#[test]
+fn off_centre_heart_in_a_400_mm_field_is_segmented() {
+    let Some(mut models) = models() else { return };
+    let (cta, truth) = study_on(
+        4,
+        [250, 250, 96],
+        [1.6, 1.6, 2.0],
+        nalgebra::Matrix3::identity(),
+        [110.0, -95.0, 0.0],
+    );
+    let (lv, rv) = cta_dice(&mut models, &cta, &truth);
+    assert!(lv > 0.90 && rv > 0.75, "LV {lv}, RV {rv}");
+}
+
+/// Slices stored from head to feet (negative z step) and a feet-first study (x and
+/// z flipped) give the labels of the same anatomy in the ordinary grid.
+#[test]
+fn negative_z_step_and_feet_first_studies_are_segmented_like_head_first() {
+    let Some(mut models) = models() else { return };
+    let head_first = nalgebra::Matrix3::identity();
+    let negative_z = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, 1.0, -1.0));
+    let feet_first = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(-1.0, 1.0, -1.0));
+    let mut lv_voxels = Vec::new();
+    for (name, direction) in [
+        ("head-first", head_first),
+        ("negative z step", negative_z),
+        ("feet-first", feet_first),
+    ] {
+        let (cta, truth) = study_on(5, [128, 128, 96], [1.6, 1.6, 2.0], direction, [0.0; 3]);
+        let seg = segment_cta(&cta, &mut models, &SegmentOptions::default()).unwrap();
+        let lv = dice(&seg.labels.data, &truth.data, CTA_LV_LABEL).unwrap();
+        let rv = dice(&seg.labels.data, &truth.data, CTA_RV_LABEL).unwrap();
+        assert!(lv > 0.90 && rv > 0.75, "{name}: LV {lv}, RV {rv}");
+        lv_voxels.push(
+            seg.labels
+                .data
+                .iter()
+                .filter(|&&l| l == CTA_LV_LABEL)
+                .count() as f64,
+        );
+    }
+    // the same anatomy on the same voxel centres: the volumes agree closely
+    for v in &lv_voxels[1..] {
+        assert!((v / lv_voxels[0] - 1.0).abs() < 0.03, "{lv_voxels:?}");
+    }
+}
+
+/// A CTA of the abdomen (the field 250 mm below the heart) has no heart: the
+/// localiser says so instead of returning labels of something else.
+#[test]
+fn cta_without_a_heart_is_a_clear_not_found_error() {
+    let Some(mut models) = models() else { return };
+    let (cta, _) = study_on(
+        6,
+        [128, 128, 60],
+        [1.6, 1.6, 2.0],
+        nalgebra::Matrix3::identity(),
+        [0.0, 0.0, 250.0],
+    );
+    match segment_cta(&cta, &mut models, &SegmentOptions::default()) {
+        Err(SegmentationError::NotFound { structure }) => {
+            assert!(structure.starts_with("heart"), "{structure}")
+        }
+        other => panic!("expected no heart, got {:?}", other.map(|s| s.lv_surface.len())),
+    }
 }

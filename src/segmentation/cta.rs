@@ -1,15 +1,20 @@
 //! CTA: slice-wise U-Net segmentation of the LV and RV epicardial regions.
 //!
-//! Every axial slice (constant `k`) is normalised (the card's HU window), resampled
-//! in-plane to the network grid ([`SliceFrame`]), batched through the model, and
-//! its class probabilities are read back on the original voxels through the exact
-//! inverse map. Labels are the arg-max; each class then keeps its largest 3D
-//! component and has its holes filled.
+//! The volume is cut into axial slices by its LPS geometry ([`AxialSlicing`]: the
+//! index axis closest to S/I, shown with the patient's left along columns and
+//! posterior along rows, whatever the patient position or slice order). The heart
+//! localiser ([`locate_heart`]) runs the network coarsely over the whole field of
+//! view; then every slice through the heart is normalised (the card's HU window),
+//! resampled in-plane to the network grid around the heart ([`SliceFrame`]), batched
+//! through the model, and its class probabilities are read back on the original
+//! voxels through the exact inverse map. Labels are the arg-max; each class then
+//! keeps its largest 3D component and has its holes filled.
 
 use super::card::{InputSpec, ModelCard};
 use super::morphology::{fill_holes, keep_largest_component};
 use super::runtime::{ModelVersion, Models};
-use super::slices::SliceFrame;
+use super::locate::{locate_heart, HeartLocation, LocatorParams};
+use super::slices::{AxialSlicing, SliceFrame};
 use super::surface::{downsample_uniform, surface_points};
 use super::{SegmentOptions, SegmentationError};
 use crate::imaging::Volume;
@@ -53,47 +58,48 @@ pub fn check_cta_card(card: &ModelCard) -> Result<(), SegmentationError> {
     Ok(())
 }
 
-/// The network input for slices `slices` of `volume`: `[slices.len(), H, W]`,
-/// normalised and resampled exactly as at inference (also used to export training
-/// data, so training and inference cannot drift apart).
+/// The network input for `(slice, frame)` items of `volume` (slices cut by
+/// `slicing`): `[items.len(), H, W]`, normalised and resampled exactly as at
+/// inference (also used to export training data, so training and inference cannot
+/// drift apart). Voxels that are not finite, and the area beyond the field of
+/// view, read as the bottom of the window.
 pub fn cta_network_input(
     volume: &Volume<f32>,
     spec: &InputSpec,
-    slices: std::ops::Range<usize>,
+    slicing: &AxialSlicing,
+    items: &[(usize, SliceFrame)],
 ) -> Vec<f32> {
-    let frame = SliceFrame::new(&volume.geometry, spec.input_size, spec.input_spacing);
-    let [nx, ny, _] = volume.geometry.dims;
-    let plane = frame.height * frame.width;
+    let plane = spec.input_size[0] * spec.input_size[1];
     let low = spec.normalisation.apply(f32::NEG_INFINITY, 1.0);
-    let mut out = vec![0.0f32; slices.len() * plane];
+    let mut out = vec![0.0f32; items.len() * plane];
     out.par_chunks_mut(plane)
-        .zip(slices.into_par_iter())
-        .for_each(|(dst, k)| {
-            let src: Vec<f32> = volume.data[k * nx * ny..(k + 1) * nx * ny]
-                .iter()
-                .map(|&v| {
-                    if v.is_finite() {
-                        spec.normalisation.apply(v, 1.0)
-                    } else {
-                        low
-                    }
-                })
-                .collect();
+        .zip(items.par_iter())
+        .for_each(|(dst, (s, frame))| {
+            let mut src = vec![0.0f32; slicing.plane_len()];
+            slicing.gather(&volume.data, *s, &mut src);
+            for v in src.iter_mut() {
+                *v = if v.is_finite() {
+                    spec.normalisation.apply(*v, 1.0)
+                } else {
+                    low
+                };
+            }
             frame.slice_to_network(&src, low, dst);
         });
     out
 }
 
 /// Reads per-class probabilities (`[C, H, W]` of one slice) back onto the slice's
-/// voxels and writes the arg-max label of each voxel into `labels` (`nx × ny`).
+/// voxels and writes the arg-max label of each voxel into `labels` (`nu × nv`,
+/// `u` fastest); voxels the network map does not cover are background.
 fn probabilities_to_labels(frame: &SliceFrame, classes: usize, probs: &[f32], labels: &mut [u8]) {
-    let [nx, ny] = frame.slice_dims;
+    let [nu, _] = frame.slice_dims;
     let plane = frame.height * frame.width;
-    for j in 0..ny {
-        for i in 0..nx {
-            // outside the network's field the voxel is background
-            let Some(tap) = frame.network_tap(i as f64, j as f64) else {
-                labels[i + nx * j] = 0;
+    labels.fill(0);
+    let (us, vs) = frame.covered();
+    for v in vs {
+        for u in us.clone() {
+            let Some(tap) = frame.network_tap(u as f64, v as f64) else {
                 continue;
             };
             let mut best = (0usize, f32::NEG_INFINITY);
@@ -103,7 +109,7 @@ fn probabilities_to_labels(frame: &SliceFrame, classes: usize, probs: &[f32], la
                     best = (c, p);
                 }
             }
-            labels[i + nx * j] = best.0 as u8;
+            labels[u + nu * v] = best.0 as u8;
         }
     }
 }
@@ -114,6 +120,8 @@ pub struct CtaLabels {
     /// Labels on the CTA grid: 0 background, 1 LV epicardial region, 2 RV region;
     /// each class reduced to its largest component with its holes filled.
     pub labels: Volume<u8>,
+    /// Where the localiser put the heart (the fine pass's window and slices).
+    pub location: HeartLocation,
     /// The model that produced them.
     pub model: ModelVersion,
 }
@@ -131,45 +139,90 @@ pub fn segment_cta(
     cta_surfaces(segment_cta_labels(volume, models, options)?, options)
 }
 
-/// The CTA U-Net slice by slice, the probabilities read back onto every voxel, then
-/// per class the largest 3D component with its holes filled.
+/// The heart localiser's coarse pass ([`locate_heart`]), then the CTA U-Net on the
+/// window around the heart, slice by slice over the heart's slices, the
+/// probabilities read back onto every voxel, then per class the largest 3D
+/// component with its holes filled. Slices follow the LPS geometry
+/// ([`AxialSlicing`]), not the index order.
 ///
 /// # Errors
 /// [`SegmentationError::IncompatibleModel`] for a card with other classes,
 /// [`SegmentationError::Runtime`] when inference fails,
-/// [`SegmentationError::NotFound`] when a structure is absent,
-/// [`SegmentationError::Cancelled`].
+/// [`SegmentationError::NotFound`] when the localiser finds no heart or a
+/// structure is absent, [`SegmentationError::Cancelled`].
 pub fn segment_cta_labels(
     volume: &Volume<f32>,
     models: &mut Models,
     options: &SegmentOptions,
 ) -> Result<CtaLabels, SegmentationError> {
+    segment_cta_labels_with(volume, models, options, &LocatorParams::default())
+}
+
+/// [`segment_cta_labels`] with explicit localiser settings.
+///
+/// # Errors
+/// As [`segment_cta_labels`].
+pub fn segment_cta_labels_with(
+    volume: &Volume<f32>,
+    models: &mut Models,
+    options: &SegmentOptions,
+    locator: &LocatorParams,
+) -> Result<CtaLabels, SegmentationError> {
     let model = &mut models.cta;
     check_cta_card(model.card())?;
     let card = model.card().clone();
-    let frame = SliceFrame::new(
-        &volume.geometry,
-        card.input.input_size,
-        card.input.input_spacing,
-    );
-    let [nx, ny, nz] = volume.geometry.dims;
-    let classes = card.input.classes.len();
-    let plane = frame.height * frame.width;
-    let mut labels = Volume::filled(volume.geometry.clone(), 0u8);
+    let spec = &card.input;
+    let geometry = &volume.geometry;
+    let slicing = AxialSlicing::of(geometry);
+    let classes = spec.classes.len();
     let batch = models.batch_size;
-    for start in (0..nz).step_by(batch) {
+    let inputs = |items: &[(usize, SliceFrame)]| cta_network_input(volume, spec, &slicing, items);
+    let mut network = |n: usize, images: &[f32]| -> Result<Vec<f32>, SegmentationError> {
+        Ok(model.probabilities(n, images)?)
+    };
+    let location = locate_heart(
+        geometry,
+        &slicing,
+        spec.input_size,
+        spec.input_spacing,
+        classes,
+        locator,
+        batch,
+        &options.cancel,
+        &inputs,
+        &mut network,
+    )?;
+    let frame = SliceFrame::new(
+        geometry,
+        &slicing,
+        spec.input_size,
+        spec.input_spacing,
+        location.centre_uv,
+    );
+    let plane = frame.height * frame.width;
+    let slice_len = slicing.plane_len();
+    let mut labels = Volume::filled(geometry.clone(), 0u8);
+    let slices: Vec<usize> = location.slices.clone().collect();
+    let mut planes = vec![0u8; batch * slice_len];
+    for chunk in slices.chunks(batch) {
         if options.cancel.is_cancelled() {
             return Err(SegmentationError::Cancelled);
         }
-        let end = (start + batch).min(nz);
-        let input = cta_network_input(volume, &card.input, start..end);
-        let probs = model.probabilities(end - start, &input)?;
-        labels.data[start * nx * ny..end * nx * ny]
-            .par_chunks_mut(nx * ny)
+        let items: Vec<(usize, SliceFrame)> = chunk.iter().map(|&s| (s, frame)).collect();
+        let probs = network(items.len(), &inputs(&items))?;
+        planes[..chunk.len() * slice_len]
+            .par_chunks_mut(slice_len)
             .zip(probs.par_chunks(classes * plane))
             .for_each(|(slice_labels, slice_probs)| {
                 probabilities_to_labels(&frame, classes, slice_probs, slice_labels)
             });
+        for (n, &s) in chunk.iter().enumerate() {
+            slicing.scatter(
+                &planes[n * slice_len..(n + 1) * slice_len],
+                s,
+                &mut labels.data,
+            );
+        }
     }
     // LV first, then RV: the RV clean-up never touches LV voxels, so the LV
     // surface does not depend on it
@@ -179,6 +232,7 @@ pub fn segment_cta_labels(
     }
     Ok(CtaLabels {
         labels,
+        location,
         model: models.cta.version(),
     })
 }
@@ -256,7 +310,10 @@ mod tests {
             }
         }
         v.data[0] = f32::NAN;
-        let x = cta_network_input(&v, &card().input, 0..2);
+        let spec = card().input;
+        let slicing = AxialSlicing::of(&g);
+        let frame = SliceFrame::centred(&g, &slicing, spec.input_size, spec.input_spacing);
+        let x = cta_network_input(&v, &spec, &slicing, &[(0, frame), (1, frame)]);
         assert_eq!(x.len(), 2 * 32 * 32);
         assert!(
             x[..1024].iter().all(|&p| p == 0.0),
@@ -269,7 +326,7 @@ mod tests {
     #[test]
     fn probabilities_come_back_as_the_argmax_on_the_voxels() {
         let g = Geometry::axis_aligned([64, 64, 1], [1.0; 3], [0.0; 3]).unwrap();
-        let frame = SliceFrame::new(&g, [32, 32], [2.0, 2.0]);
+        let frame = SliceFrame::centred(&g, &AxialSlicing::of(&g), [32, 32], [2.0, 2.0]);
         // class 1 wins in the left half of the network image, class 2 in the right
         let plane = 32 * 32;
         let mut probs = vec![0.0f32; 3 * plane];
@@ -290,6 +347,23 @@ mod tests {
         assert_eq!(labels[31 + 64 * 10], 1);
         assert_eq!(labels[32 + 64 * 10], 2);
         assert_eq!(labels[0], 1);
+    }
+
+    #[test]
+    fn voxels_beyond_an_off_centre_window_are_background() {
+        let g = Geometry::axis_aligned([100, 100, 1], [1.0; 3], [0.0; 3]).unwrap();
+        // 32 × 2 mm window centred at (20, 75): covers i −12..=52, j 43..=107 (clipped)
+        let frame = SliceFrame::new(&g, &AxialSlicing::of(&g), [32, 32], [2.0, 2.0], [20.0, 75.0]);
+        let probs: Vec<f32> = (0..3 * 32 * 32)
+            .map(|p| if p / 1024 == 1 { 0.8 } else { 0.1 })
+            .collect();
+        let mut labels = vec![7u8; 100 * 100];
+        probabilities_to_labels(&frame, 3, &probs, &mut labels);
+        for (o, &l) in labels.iter().enumerate() {
+            let (i, j) = (o % 100, o / 100);
+            let inside = i <= 52 && (43..=107).contains(&j);
+            assert_eq!(l, u8::from(inside), "({i}, {j})");
+        }
     }
 
     #[test]

@@ -6,9 +6,9 @@
 //! the same network grids.
 
 use super::card::InputSpec;
-use super::cta::{cta_network_input, CTA_CLASSES};
+use super::cta::{cta_network_input, CTA_CLASSES, CTA_LV_LABEL};
 use super::polar::sample_polar_stack;
-use super::slices::SliceFrame;
+use super::slices::{AxialSlicing, SliceFrame};
 use super::spect::{spect_network_input, SPECT_CLASSES, SPECT_LV_LABEL};
 use super::SegmentationError;
 use crate::imaging::{read_nifti, ImagingError, LoadOptions, Volume};
@@ -192,16 +192,53 @@ impl Samples {
     }
 }
 
-/// CTA training slices of one case: every slice holding LV or RV truth, and every
-/// `background_every`-th slice of the others (0: none). Targets are the majority
-/// truth label over each network pixel's footprint.
+/// The in-plane centre `(u, v)` of the truth LV's bounding box (the point the heart
+/// localiser aims the fine pass at), or the slice centre when there is no LV.
+pub fn truth_heart_centre(labels: &Volume<u8>, slicing: &AxialSlicing) -> [f64; 2] {
+    let (mut lo, mut hi) = ([usize::MAX; 2], [0usize; 2]);
+    let [nx, ny, _] = labels.geometry.dims;
+    for (o, _) in labels
+        .data
+        .iter()
+        .enumerate()
+        .filter(|(_, &l)| l == CTA_LV_LABEL)
+    {
+        let ijk = [o % nx, o / nx % ny, o / (nx * ny)];
+        for (axis, x) in [ijk[slicing.column_axis], ijk[slicing.row_axis]]
+            .into_iter()
+            .enumerate()
+        {
+            lo[axis] = lo[axis].min(x);
+            hi[axis] = hi[axis].max(x);
+        }
+    }
+    if lo[0] == usize::MAX {
+        let [nu, nv] = slicing.plane_dims();
+        return [(nu as f64 - 1.0) / 2.0, (nv as f64 - 1.0) / 2.0];
+    }
+    [0.5 * (lo[0] + hi[0]) as f64, 0.5 * (lo[1] + hi[1]) as f64]
+}
+
+/// CTA training slices of one case: every axial slice ([`AxialSlicing`]) holding LV
+/// or RV truth, and every `background_every`-th slice of the others (0: none), in a
+/// window centred on the truth LV ([`truth_heart_centre`], as the localiser centres
+/// it at inference). Targets are the majority truth label over each network
+/// pixel's footprint.
 pub fn cta_samples(case: &LabelledCase, spec: &InputSpec, background_every: usize) -> Samples {
-    let frame = SliceFrame::new(&case.cta.geometry, spec.input_size, spec.input_spacing);
-    let [nx, ny, nz] = case.cta.geometry.dims;
+    let geometry = &case.cta.geometry;
+    let slicing = AxialSlicing::of(geometry);
+    let frame = SliceFrame::new(
+        geometry,
+        &slicing,
+        spec.input_size,
+        spec.input_spacing,
+        truth_heart_centre(&case.cta_labels, &slicing),
+    );
     let mut samples = Samples::empty(spec);
     let mut others = 0usize;
-    for k in 0..nz {
-        let slice = &case.cta_labels.data[k * nx * ny..(k + 1) * nx * ny];
+    let mut slice = vec![0u8; slicing.plane_len()];
+    for s in 0..slicing.slice_count() {
+        slicing.gather(&case.cta_labels.data, s, &mut slice);
         if !slice.iter().any(|&l| l != 0) {
             others += 1;
             if background_every == 0 || !others.is_multiple_of(background_every) {
@@ -210,10 +247,10 @@ pub fn cta_samples(case: &LabelledCase, spec: &InputSpec, background_every: usiz
         }
         samples
             .images
-            .extend(cta_network_input(&case.cta, spec, k..k + 1));
+            .extend(cta_network_input(&case.cta, spec, &slicing, &[(s, frame)]));
         samples
             .targets
-            .extend(majority_labels(&frame, slice, CTA_CLASSES.len()));
+            .extend(majority_labels(&frame, &slice, CTA_CLASSES.len()));
         samples.count += 1;
     }
     samples
@@ -405,7 +442,7 @@ mod tests {
         use crate::imaging::Geometry;
         let g = Geometry::axis_aligned([8, 8, 1], [1.0; 3], [0.0; 3]).unwrap();
         // 2×2 network pixels of 4 mm over an 8×8 slice of 1 mm voxels
-        let frame = SliceFrame::new(&g, [2, 2], [4.0, 4.0]);
+        let frame = SliceFrame::centred(&g, &AxialSlicing::of(&g), [2, 2], [4.0, 4.0]);
         let mut slice = vec![0u8; 64];
         for j in 0..4 {
             for i in 0..4 {

@@ -3,7 +3,8 @@
 //!
 //! - [`runtime`]: the ONNX Runtime library (loaded at run time), sessions, pools.
 //! - [`card`]: model cards (sha256-pinned model files, input contract).
-//! - [`cta`]: slice-wise CTA inference ([`slices`] maps slices ↔ network pixels).
+//! - [`cta`]: slice-wise CTA inference ([`slices`] maps slices ↔ network pixels,
+//!   [`locate`] finds the heart in the field of view first).
 //! - [`spect`]: SPECT LV frame ([`lv_frame`]), long-axis polar images ([`polar`]).
 //! - [`morphology`]: largest component, hole filling; [`surface`]: point clouds.
 //! - [`evaluate`]: Dice and surface distance against the phantom's truth.
@@ -15,6 +16,7 @@ pub mod cohort;
 pub mod cta;
 pub mod dataset;
 pub mod evaluate;
+pub mod locate;
 pub mod lv_frame;
 pub mod morphology;
 pub mod polar;
@@ -25,9 +27,10 @@ pub mod surface;
 
 pub use card::{CardError, ModelCard, Normalisation};
 pub use cta::{
-    cta_surfaces, segment_cta, segment_cta_labels, CtaLabels, CtaSegmentation, CTA_LV_LABEL,
-    CTA_RV_LABEL,
+    cta_surfaces, segment_cta, segment_cta_labels, segment_cta_labels_with, CtaLabels,
+    CtaSegmentation, CTA_LV_LABEL, CTA_RV_LABEL,
 };
+pub use locate::{HeartLocation, LocatorParams};
 pub use lv_frame::LvFrame;
 pub use runtime::{ModelPool, ModelVersion, Models, ModelsConfig, OrtRuntime, RuntimeError};
 pub use spect::{segment_spect, SpectSegmentation, SPECT_LV_LABEL};
