@@ -176,7 +176,7 @@ fn main() {
     let mut models = Models::load(&runtime, &config).expect("committed models load");
     let options = SegmentOptions::default();
     println!("cohort seed {seed}, cases 0..{count}");
-    println!("variant            case  LV dice  RV dice  LV surf mm  centre err mm  slices  seconds");
+    println!("variant            case  LV dice  RV dice  LV surf mm  window-LV mm  slices  seconds");
     for index in 0..count {
         let case_seed = cohort_case_seed(seed, index);
         let p = phantom::generate(&PhantomConfig::preset(Preset::Small, case_seed))
@@ -193,11 +193,25 @@ fn main() {
             let g = grid(v, lv_centre, flip);
             let (cta, truth): (Volume<f32>, Volume<u8>) =
                 phantom::cta::render(&anatomy, &g, case_seed);
+            if let Ok(dir) = std::env::var("CARDIOFUSE_ROBUST_DUMP") {
+                let stem = format!("{dir}/{}-{index}", v.name);
+                cardiofuse::imaging::write_nifti_gz(format!("{stem}-cta.nii.gz").as_ref(), &cta)
+                    .expect("dump");
+            }
             let t = std::time::Instant::now();
             let result = segment_cta_labels(&cta, &mut models, &options);
             let seconds = t.elapsed().as_secs_f64();
             match result {
                 Ok(seg) => {
+                    if let Ok(dir) = std::env::var("CARDIOFUSE_ROBUST_DUMP") {
+                        let stem = format!("{dir}/{}-{index}", v.name);
+                        let labels = seg.labels.map(|&l| l as f32);
+                        cardiofuse::imaging::write_nifti_gz(
+                            format!("{stem}-labels.nii.gz").as_ref(),
+                            &labels,
+                        )
+                        .expect("dump");
+                    }
                     let lv = dice(&seg.labels.data, &truth.data, CTA_LV_LABEL).unwrap_or(0.0);
                     let rv = dice(&seg.labels.data, &truth.data, CTA_RV_LABEL).unwrap_or(0.0);
                     let s = options.surface.smoothing_voxels;
@@ -215,10 +229,19 @@ fn main() {
                     let d = c.coords - lv_centre;
                     let err = (d - axis * d.dot(&axis)).norm();
                     println!(
-                        "{:<18} {index:>4}  {lv:>7.3}  {rv:>7.3}  {surf:>10.2}  {err:>13.1}  {:>6}  {seconds:>7.2}",
+                        "{:<18} {index:>4}  {lv:>7.3}  {rv:>7.3}  {surf:>10.2}  {err:>12.1}  {:>6}  {seconds:>7.2}",
                         v.name,
                         seg.location.slices.len()
                     );
+                    if err > 40.0 || lv < 0.9 {
+                        for c in &seg.location.candidates {
+                            let d = (Point3::from(c.centroid_mm) - Point3::from(lv_centre)).norm();
+                            println!(
+                                "    candidate LV {:.0} ml, RV {:.0} ml, {d:.0} mm from the LV centre",
+                                c.lv_ml, c.rv_ml
+                            );
+                        }
+                    }
                 }
                 Err(e) => println!("{:<18} {index:>4}  FAILED: {e}", v.name),
             }

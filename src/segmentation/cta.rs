@@ -192,48 +192,155 @@ pub fn segment_cta_labels_with(
         &inputs,
         &mut network,
     )?;
-    let frame = SliceFrame::new(
-        geometry,
-        &slicing,
-        spec.input_size,
-        spec.input_spacing,
-        location.centre_uv,
-    );
-    let plane = frame.height * frame.width;
-    let slice_len = slicing.plane_len();
-    let mut labels = Volume::filled(geometry.clone(), 0u8);
-    let slices: Vec<usize> = location.slices.clone().collect();
-    let mut planes = vec![0u8; batch * slice_len];
-    for chunk in slices.chunks(batch) {
-        if options.cancel.is_cancelled() {
-            return Err(SegmentationError::Cancelled);
+    let mut location = location;
+    let mut fine = |location: &HeartLocation| -> Result<Volume<u8>, SegmentationError> {
+        let frame = SliceFrame::new(
+            geometry,
+            &slicing,
+            spec.input_size,
+            spec.input_spacing,
+            location.centre_uv,
+        );
+        let plane = frame.height * frame.width;
+        let slice_len = slicing.plane_len();
+        let mut labels = Volume::filled(geometry.clone(), 0u8);
+        let slices: Vec<usize> = location.slices.clone().collect();
+        let mut planes = vec![0u8; batch * slice_len];
+        for chunk in slices.chunks(batch) {
+            if options.cancel.is_cancelled() {
+                return Err(SegmentationError::Cancelled);
+            }
+            let items: Vec<(usize, SliceFrame)> = chunk.iter().map(|&s| (s, frame)).collect();
+            let probs = network(items.len(), &inputs(&items))?;
+            planes[..chunk.len() * slice_len]
+                .par_chunks_mut(slice_len)
+                .zip(probs.par_chunks(classes * plane))
+                .for_each(|(slice_labels, slice_probs)| {
+                    probabilities_to_labels(&frame, classes, slice_probs, slice_labels)
+                });
+            for (n, &s) in chunk.iter().enumerate() {
+                slicing.scatter(
+                    &planes[n * slice_len..(n + 1) * slice_len],
+                    s,
+                    &mut labels.data,
+                );
+            }
         }
-        let items: Vec<(usize, SliceFrame)> = chunk.iter().map(|&s| (s, frame)).collect();
-        let probs = network(items.len(), &inputs(&items))?;
-        planes[..chunk.len() * slice_len]
-            .par_chunks_mut(slice_len)
-            .zip(probs.par_chunks(classes * plane))
-            .for_each(|(slice_labels, slice_probs)| {
-                probabilities_to_labels(&frame, classes, slice_probs, slice_labels)
-            });
-        for (n, &s) in chunk.iter().enumerate() {
-            slicing.scatter(
-                &planes[n * slice_len..(n + 1) * slice_len],
-                s,
-                &mut labels.data,
-            );
+        // LV first, then RV: the RV clean-up never touches LV voxels, so the LV
+        // surface does not depend on it
+        for label in [CTA_LV_LABEL, CTA_RV_LABEL] {
+            keep_largest_component(&mut labels, label);
+            fill_holes(&mut labels, label);
         }
-    }
-    // LV first, then RV: the RV clean-up never touches LV voxels, so the LV
-    // surface does not depend on it
-    for label in [CTA_LV_LABEL, CTA_RV_LABEL] {
-        keep_largest_component(&mut labels, label);
-        fill_holes(&mut labels, label);
+        Ok(labels)
+    };
+    let mut labels = fine(&location)?;
+    // the coarse pass sees the heart at a few slices and 3 mm cells; when the labels
+    // run into the window's side or the end of the slice range inside the field,
+    // the window was off: centre it on what was found and segment once more
+    if let Some(refined) = refit_window(&labels, &slicing, spec, &location) {
+        location = refined;
+        labels = fine(&location)?;
     }
     Ok(CtaLabels {
         labels,
         location,
         model: models.cta.version(),
+    })
+}
+
+/// The location to segment again when the LV or RV labels reach the side of the
+/// fine pass's window or the first/last slice of its range where the field goes
+/// on: the window centred on the LV labels' in-plane bounding box, the range grown
+/// by a quarter of the window on each side the labels reach. `None` when the labels
+/// lie inside (or nothing moved).
+fn refit_window(
+    labels: &Volume<u8>,
+    slicing: &AxialSlicing,
+    spec: &InputSpec,
+    location: &HeartLocation,
+) -> Option<HeartLocation> {
+    let geometry = &labels.geometry;
+    let frame = SliceFrame::new(
+        geometry,
+        slicing,
+        spec.input_size,
+        spec.input_spacing,
+        location.centre_uv,
+    );
+    let [nx, ny, _] = geometry.dims;
+    // in-plane (u, v) and slice bounds of all labels, and of the LV
+    let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+    let (mut lv_lo, mut lv_hi) = ([usize::MAX; 2], [0usize; 2]);
+    for (o, &l) in labels.data.iter().enumerate() {
+        if l == 0 {
+            continue;
+        }
+        let ijk = [o % nx, o / nx % ny, o / (nx * ny)];
+        let suv = [
+            ijk[slicing.slice_axis],
+            ijk[slicing.column_axis],
+            ijk[slicing.row_axis],
+        ];
+        for a in 0..3 {
+            lo[a] = lo[a].min(suv[a]);
+            hi[a] = hi[a].max(suv[a]);
+        }
+        if l == CTA_LV_LABEL {
+            for a in 0..2 {
+                lv_lo[a] = lv_lo[a].min(suv[a + 1]);
+                lv_hi[a] = lv_hi[a].max(suv[a + 1]);
+            }
+        }
+    }
+    if lv_lo[0] == usize::MAX {
+        return None;
+    }
+    let (us, vs) = frame.covered();
+    let [nu, nv] = slicing.plane_dims();
+    let ns = slicing.slice_count();
+    let cut_in_plane = (lo[1] == us.start && us.start > 0)
+        || (hi[1] + 1 == us.end && us.end < nu)
+        || (lo[2] == vs.start && vs.start > 0)
+        || (hi[2] + 1 == vs.end && vs.end < nv);
+    let range = &location.slices;
+    let grow = ((0.25 * spec.input_size[0] as f64 * spec.input_spacing[0])
+        / geometry.spacing[slicing.slice_axis])
+        .ceil() as usize;
+    let start = if lo[0] == range.start && range.start > 0 {
+        range.start.saturating_sub(grow)
+    } else {
+        range.start
+    };
+    let end = if hi[0] + 1 == range.end && range.end < ns {
+        (range.end + grow).min(ns)
+    } else {
+        range.end
+    };
+    let centre = if cut_in_plane {
+        [
+            0.5 * (lv_lo[0] + lv_hi[0]) as f64,
+            0.5 * (lv_lo[1] + lv_hi[1]) as f64,
+        ]
+    } else {
+        location.centre_uv
+    };
+    let moved = (centre[0] - location.centre_uv[0]).abs() >= 1.0
+        || (centre[1] - location.centre_uv[1]).abs() >= 1.0;
+    if !moved && start == range.start && end == range.end {
+        return None;
+    }
+    let mut ijk = [0.0; 3];
+    ijk[slicing.slice_axis] = 0.5 * (start + end - 1) as f64;
+    ijk[slicing.column_axis] = centre[0];
+    ijk[slicing.row_axis] = centre[1];
+    let c = geometry.index_to_point(&nalgebra::Point3::from(ijk));
+    Some(HeartLocation {
+        centre_uv: centre,
+        centre_mm: [c.x, c.y, c.z],
+        slices: start..end,
+        refitted: true,
+        ..location.clone()
     })
 }
 

@@ -15,9 +15,15 @@
 //! 2. Each coarse cell (`cell_mm` in-plane) takes the arg-max class of the tile in
 //!    which it lies deepest (the network is least reliable at its image border).
 //! 3. Heart candidates: the 26-connected components of non-background cells. The
-//!    heart is the one holding the most LV cells; it must hold at least `min_lv_ml` of
-//!    LV, else the study has no heart the network can see
-//!    ([`SegmentationError::NotFound`]).
+//!    heart is an LV beside an RV: candidates are ranked by `min(LV, 2 × RV)` volume
+//!    (the LV volume that an RV of at least half its size supports), then by LV
+//!    volume. LV alone is not enough: on a 400 mm field the U-Net also calls the
+//!    soft tissue around a vertebral body (a bright disc in a grey ring, like a
+//!    blood pool in its myocardium) "LV", at times more of it than the real LV, but
+//!    next to almost no RV (regression test
+//!    `lv_like_ring_without_an_rv_loses_to_a_smaller_lv_beside_its_rv`). The chosen
+//!    candidate must hold at least `min_lv_ml` of LV, else the study has no heart the
+//!    network can see ([`SegmentationError::NotFound`]).
 //! 4. Result: the fine pass's window centre = the centre of the LV cells' in-plane
 //!    bounding box (the RV lies within ≈ 70 mm of it, the window reaches ≈ 100 mm),
 //!    and the slices to segment = the candidate's slice extent grown by one coarse
@@ -78,6 +84,22 @@ pub struct HeartLocation {
     pub coarse_slices: usize,
     /// Network windows per coarse slice.
     pub tiles_per_slice: usize,
+    /// The best-ranked candidates, the chosen one first (at most 5).
+    pub candidates: Vec<Candidate>,
+    /// True when the fine pass found the heart running into its window or slice
+    /// range and was run once more on the refitted ones (`segment_cta_labels`).
+    pub refitted: bool,
+}
+
+/// One connected non-background region of the coarse pass.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Candidate {
+    /// Its LV cells' volume (ml).
+    pub lv_ml: f64,
+    /// Its RV cells' volume (ml).
+    pub rv_ml: f64,
+    /// Centroid of its cells, LPS mm.
+    pub centroid_mm: [f64; 3],
 }
 
 /// Centres (fractional index) of the tiles covering `n` voxels of `spacing` mm
@@ -209,13 +231,55 @@ pub fn locate_heart(
     let inside: Vec<bool> = label.iter().map(|&l| l != 0).collect();
     let (id, sizes) = label_components(&inside, [cu, cv, coarse.len()]);
     let mut lv_cells = vec![0usize; sizes.len()];
+    let mut sums = vec![[0.0f64; 3]; sizes.len()];
     for (cell, &c) in id.iter().enumerate() {
-        if c != 0 && label[cell] == LV {
+        if c == 0 {
+            continue;
+        }
+        if label[cell] == LV {
             lv_cells[c as usize] += 1;
         }
+        let (a, b) = (cell % plane % cu, cell % plane / cu);
+        let sum = &mut sums[c as usize];
+        sum[0] += coarse[cell / plane] as f64;
+        sum[1] += cells_u[a];
+        sum[2] += cells_v[b];
     }
     let cell_ml = (step_u as f64 * sp_u) * (step_v as f64 * sp_v) * (step_s as f64 * sp_s) / 1000.0;
-    let best = (1..sizes.len()).max_by_key(|&c| (lv_cells[c], std::cmp::Reverse(c)));
+    let to_mm = |s: f64, u: f64, v: f64| {
+        let mut ijk = [0.0; 3];
+        ijk[slicing.slice_axis] = s;
+        ijk[slicing.column_axis] = u;
+        ijk[slicing.row_axis] = v;
+        let p = geometry.index_to_point(&Point3::from(ijk));
+        [p.x, p.y, p.z]
+    };
+    // the heart is an LV beside an RV: rank by the LV volume an RV of at least
+    // half its size supports, then by LV volume (module docs, step 3)
+    let rv_cells = |c: usize| sizes[c] - lv_cells[c];
+    let supported = |c: usize| lv_cells[c].min(2 * rv_cells(c));
+    let mut order: Vec<usize> = (1..sizes.len()).collect();
+    order.sort_by_key(|&c| {
+        (
+            std::cmp::Reverse(supported(c)),
+            std::cmp::Reverse(lv_cells[c]),
+            c,
+        )
+    });
+    let candidates: Vec<Candidate> = order
+        .iter()
+        .take(5)
+        .map(|&c| {
+            let n = sizes[c] as f64;
+            let [s, u, v] = sums[c].map(|x| x / n);
+            Candidate {
+                lv_ml: lv_cells[c] as f64 * cell_ml,
+                rv_ml: rv_cells(c) as f64 * cell_ml,
+                centroid_mm: to_mm(s, u, v),
+            }
+        })
+        .collect();
+    let best = order.first().copied();
     let lv_ml = best.map_or(0.0, |c| lv_cells[c] as f64 * cell_ml);
     let Some(best) = best.filter(|_| lv_ml >= params.min_lv_ml) else {
         return Err(SegmentationError::NotFound {
@@ -247,18 +311,19 @@ pub fn locate_heart(
     let centre_uv = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])];
     let margin = ((step_s as f64 * sp_s + params.margin_mm) / sp_s).ceil() as usize;
     let slices = s_lo.saturating_sub(margin)..(s_hi + margin + 1).min(ns);
-    let mut ijk = [0.0; 3];
-    ijk[slicing.slice_axis] = 0.5 * (slices.start + slices.end - 1) as f64;
-    ijk[slicing.column_axis] = centre_uv[0];
-    ijk[slicing.row_axis] = centre_uv[1];
-    let c = geometry.index_to_point(&Point3::from(ijk));
     Ok(HeartLocation {
         centre_uv,
-        centre_mm: [c.x, c.y, c.z],
+        centre_mm: to_mm(
+            0.5 * (slices.start + slices.end - 1) as f64,
+            centre_uv[0],
+            centre_uv[1],
+        ),
         slices,
         coarse_lv_ml: lv_ml,
         coarse_slices: coarse.len(),
         tiles_per_slice: tiles.len(),
+        candidates,
+        refitted: false,
     })
 }
 
@@ -316,13 +381,9 @@ mod tests {
         out
     }
 
-    /// A 400 mm field (1 mm voxels, 2 mm slices) with a bright 50 mm ball (LV) and
-    /// a dimmer ball beside it (RV) far off centre; `axes` permutes/flips the grid.
-    fn volume(
-        axes: [(usize, f64); 3],
-        centre: [f64; 3],
-        bright: bool,
-    ) -> (Geometry, Vec<f32>, [usize; 2]) {
+    /// A 400 mm field (1 mm voxels, 2 mm slices) holding `balls` (centre mm,
+    /// radius mm, value); `axes` permutes/flips the grid.
+    fn volume(axes: [(usize, f64); 3], balls: &[([f64; 3], f64, f32)]) -> (Geometry, Vec<f32>) {
         let mut d = nalgebra::Matrix3::zeros();
         let mut dims = [0; 3];
         let mut spacing = [0.0; 3];
@@ -340,25 +401,27 @@ mod tests {
         }
         let g = Geometry::new(dims, spacing, origin, d).unwrap();
         let mut data = vec![-1000.0f32; g.voxel_count()];
-        let rv = [centre[0] - 45.0, centre[1] - 20.0, centre[2]];
         for k in 0..dims[2] {
             for j in 0..dims[1] {
                 for i in 0..dims[0] {
                     let p = g.index_to_point(&Point3::new(i as f64, j as f64, k as f64));
-                    let r = |c: [f64; 3]| {
-                        ((p.x - c[0]).powi(2) + (p.y - c[1]).powi(2) + (p.z - c[2]).powi(2)).sqrt()
-                    };
-                    let o = g.offset(i, j, k);
-                    if bright && r(centre) < 25.0 {
-                        data[o] = 1.0;
-                    } else if bright && r(rv) < 20.0 {
-                        data[o] = 0.7;
+                    for (c, r, value) in balls {
+                        if (p - Point3::from(*c)).norm() < *r {
+                            data[g.offset(i, j, k)] = *value;
+                        }
                     }
                 }
             }
         }
-        let s = AxialSlicing::of(&g);
-        (g, data, s.plane_dims())
+        (g, data)
+    }
+
+    /// An LV ball (class 1, 25 mm) with an RV ball (class 2, 20 mm) beside it.
+    fn heart(centre: [f64; 3]) -> [([f64; 3], f64, f32); 2] {
+        [
+            (centre, 25.0, 1.0),
+            ([centre[0] - 45.0, centre[1] - 20.0, centre[2]], 20.0, 0.7),
+        ]
     }
 
     fn locate(g: &Geometry, data: &[f32]) -> Result<HeartLocation, SegmentationError> {
@@ -399,7 +462,7 @@ mod tests {
             [(0, 1.0), (1, 1.0), (2, -1.0)],
             [(2, 1.0), (0, -1.0), (1, 1.0)],
         ] {
-            let (g, data, _) = volume(axes, centre, true);
+            let (g, data) = volume(axes, &heart(centre));
             let loc = locate(&g, &data).unwrap();
             assert_eq!(loc.tiles_per_slice, 36, "{axes:?}");
             // the in-plane centre is the LV ball's centre within a cell
@@ -427,7 +490,7 @@ mod tests {
 
     #[test]
     fn study_without_a_heart_is_a_not_found_error_naming_the_localiser() {
-        let (g, data, _) = volume([(0, 1.0), (1, 1.0), (2, 1.0)], [0.0; 3], false);
+        let (g, data) = volume([(0, 1.0), (1, 1.0), (2, 1.0)], &[]);
         match locate(&g, &data) {
             Err(SegmentationError::NotFound { structure }) => {
                 assert!(structure.starts_with("heart"), "{structure}");
@@ -435,5 +498,24 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn lv_like_ring_without_an_rv_loses_to_a_smaller_lv_beside_its_rv() {
+        // a 35 mm "LV" ball (180 ml) alone, and the 25 mm LV (65 ml) with its RV
+        let lone = ([-120.0, 100.0, 60.0], 35.0, 1.0);
+        let centre = [90.0, -60.0, 60.0];
+        let [lv, rv] = heart(centre);
+        let (g, data) = volume([(0, 1.0), (1, 1.0), (2, 1.0)], &[lone, lv, rv]);
+        let loc = locate(&g, &data).unwrap();
+        assert!(
+            (loc.centre_mm[0] - centre[0]).abs() <= 3.2 && (loc.centre_mm[1] - centre[1]).abs() <= 3.2,
+            "{:?}",
+            loc.centre_mm
+        );
+        // the lone ball is the other candidate, with more LV
+        assert_eq!(loc.candidates.len(), 2);
+        assert!(loc.candidates[1].lv_ml > 2.0 * loc.candidates[0].lv_ml, "{:?}", loc.candidates);
+        assert_eq!(loc.candidates[1].rv_ml, 0.0);
     }
 }
