@@ -9,11 +9,18 @@
 //! Cases are `phantom cohort --seed SEED` cases `0..COUNT` (small preset anatomy).
 //! Without `--bench` (as under `cargo test --all-targets`) one case, two variants.
 //! Env: `ORT_DYLIB_PATH` (default `./.venv`), `CARDIOFUSE_ROBUST_VARIANTS`
-//! (comma-separated names, default all).
+//! (comma-separated names, default all), `CARDIOFUSE_ROBUST_DUMP=DIR` (write each
+//! CTA and its labels), `CARDIOFUSE_ROBUST_COHORT=DIR`: instead, every case of a
+//! cohort written by `cardiofuse phantom cohort` (e.g. `--family clinical`) as it is.
+//!
+//! "covered" is the localisation check: the share of truth LV voxels inside the
+//! fine pass's window and slice range (1.000 = the localiser put the whole LV in).
 
-use cardiofuse::imaging::{Geometry, Volume};
+use cardiofuse::imaging::{write_nifti_gz, Geometry, Volume};
 use cardiofuse::phantom::{self, cohort_case_seed, Anatomy, PhantomConfig, Preset};
+use cardiofuse::segmentation::dataset::{cohort_cases, LabelledCase};
 use cardiofuse::segmentation::evaluate::{dice, surface_distance};
+use cardiofuse::segmentation::slices::{AxialSlicing, SliceFrame};
 use cardiofuse::segmentation::surface::surface_points;
 use cardiofuse::segmentation::{
     segment_cta_labels, Models, ModelsConfig, OrtRuntime, SegmentOptions, CTA_LV_LABEL,
@@ -175,76 +182,172 @@ fn main() {
     };
     let mut models = Models::load(&runtime, &config).expect("committed models load");
     let options = SegmentOptions::default();
+    if let Ok(dir) = std::env::var("CARDIOFUSE_ROBUST_COHORT") {
+        println!("cohort {dir}");
+        println!("{HEADER}");
+        for case in cohort_cases(dir.as_ref()).expect("cohort") {
+            let c = LabelledCase::read(&case).expect("case");
+            report(
+                &mut models,
+                &options,
+                &c.name,
+                0,
+                &c.cta,
+                &c.cta_labels,
+                None,
+            );
+        }
+        return;
+    }
     println!("cohort seed {seed}, cases 0..{count}");
-    println!("variant            case  LV dice  RV dice  LV surf mm  window-LV mm  slices  seconds");
+    println!("{HEADER}");
     for index in 0..count {
         let case_seed = cohort_case_seed(seed, index);
-        let p = phantom::generate(&PhantomConfig::preset(Preset::Small, case_seed))
-            .expect("phantom");
+        let p =
+            phantom::generate(&PhantomConfig::preset(Preset::Small, case_seed)).expect("phantom");
         let lv_centre = Vector3::from(p.truth.landmarks.cta.lv_centre_mm);
         // alternate the side of the off-centre heart between cases
         let flip = if index % 2 == 0 { 1.0 } else { -1.0 };
         for v in variants()
             .iter()
-            .filter(|v| wanted.as_ref().is_none_or(|w| w.iter().any(|n| n == v.name)))
+            .filter(|v| {
+                wanted
+                    .as_ref()
+                    .is_none_or(|w| w.iter().any(|n| n == v.name))
+            })
             .take(if full { usize::MAX } else { 2 })
         {
             let anatomy = anatomy_of(&p, v);
             let g = grid(v, lv_centre, flip);
             let (cta, truth): (Volume<f32>, Volume<u8>) =
                 phantom::cta::render(&anatomy, &g, case_seed);
-            if let Ok(dir) = std::env::var("CARDIOFUSE_ROBUST_DUMP") {
-                let stem = format!("{dir}/{}-{index}", v.name);
-                cardiofuse::imaging::write_nifti_gz(format!("{stem}-cta.nii.gz").as_ref(), &cta)
-                    .expect("dump");
-            }
-            let t = std::time::Instant::now();
-            let result = segment_cta_labels(&cta, &mut models, &options);
-            let seconds = t.elapsed().as_secs_f64();
-            match result {
-                Ok(seg) => {
-                    if let Ok(dir) = std::env::var("CARDIOFUSE_ROBUST_DUMP") {
-                        let stem = format!("{dir}/{}-{index}", v.name);
-                        let labels = seg.labels.map(|&l| l as f32);
-                        cardiofuse::imaging::write_nifti_gz(
-                            format!("{stem}-labels.nii.gz").as_ref(),
-                            &labels,
-                        )
-                        .expect("dump");
-                    }
-                    let lv = dice(&seg.labels.data, &truth.data, CTA_LV_LABEL).unwrap_or(0.0);
-                    let rv = dice(&seg.labels.data, &truth.data, CTA_RV_LABEL).unwrap_or(0.0);
-                    let s = options.surface.smoothing_voxels;
-                    let surf = surface_distance(
-                        &surface_points(&seg.labels, CTA_LV_LABEL, s),
-                        &surface_points(&truth, CTA_LV_LABEL, s),
-                    )
-                    .map_or(f64::NAN, |d| d.mean_mm);
-                    // in-plane distance of the window centre from the LV centre
-                    let c = Point3::from(seg.location.centre_mm);
-                    let axis = g.direction_matrix().column(
-                        cardiofuse::segmentation::slices::AxialSlicing::of(&g).slice_axis,
-                    )
-                    .into_owned();
-                    let d = c.coords - lv_centre;
-                    let err = (d - axis * d.dot(&axis)).norm();
-                    println!(
-                        "{:<18} {index:>4}  {lv:>7.3}  {rv:>7.3}  {surf:>10.2}  {err:>12.1}  {:>6}  {seconds:>7.2}",
-                        v.name,
-                        seg.location.slices.len()
-                    );
-                    if err > 40.0 || lv < 0.9 {
-                        for c in &seg.location.candidates {
-                            let d = (Point3::from(c.centroid_mm) - Point3::from(lv_centre)).norm();
-                            println!(
-                                "    candidate LV {:.0} ml, RV {:.0} ml, {d:.0} mm from the LV centre",
-                                c.lv_ml, c.rv_ml
-                            );
-                        }
-                    }
-                }
-                Err(e) => println!("{:<18} {index:>4}  FAILED: {e}", v.name),
-            }
+            report(
+                &mut models,
+                &options,
+                v.name,
+                index,
+                &cta,
+                &truth,
+                Some(lv_centre),
+            );
+        }
+    }
+}
+
+const HEADER: &str =
+    "variant            case  LV dice  RV dice  LV surf mm  covered  window-LV mm  slices  seconds";
+
+/// Segments one study, prints its line (and the localiser's candidates when it
+/// went wrong), dumps it when asked.
+fn report(
+    models: &mut Models,
+    options: &SegmentOptions,
+    name: &str,
+    index: u64,
+    cta: &Volume<f32>,
+    truth: &Volume<u8>,
+    lv_centre: Option<Vector3<f64>>,
+) {
+    let g = &cta.geometry;
+    if let Ok(dir) = std::env::var("CARDIOFUSE_ROBUST_DUMP") {
+        let stem = format!("{dir}/{name}-{index}");
+        write_nifti_gz(format!("{stem}-cta.nii.gz").as_ref(), cta).expect("dump");
+        write_nifti_gz(
+            format!("{stem}-truth.nii.gz").as_ref(),
+            &truth.map(|&l| l as f32),
+        )
+        .expect("dump");
+    }
+    let t = std::time::Instant::now();
+    let result = segment_cta_labels(cta, models, options);
+    let seconds = t.elapsed().as_secs_f64();
+    let seg = match result {
+        Ok(seg) => seg,
+        Err(e) => {
+            println!("{name:<18} {index:>4}  FAILED: {e}");
+            return;
+        }
+    };
+    if let Ok(dir) = std::env::var("CARDIOFUSE_ROBUST_DUMP") {
+        let stem = format!("{dir}/{name}-{index}");
+        write_nifti_gz(
+            format!("{stem}-labels.nii.gz").as_ref(),
+            &seg.labels.map(|&l| l as f32),
+        )
+        .expect("dump");
+    }
+    let lv = dice(&seg.labels.data, &truth.data, CTA_LV_LABEL).unwrap_or(0.0);
+    let rv = dice(&seg.labels.data, &truth.data, CTA_RV_LABEL).unwrap_or(0.0);
+    let s = options.surface.smoothing_voxels;
+    let surf = surface_distance(
+        &surface_points(&seg.labels, CTA_LV_LABEL, s),
+        &surface_points(truth, CTA_LV_LABEL, s),
+    )
+    .map_or(f64::NAN, |d| d.mean_mm);
+    // share of the truth LV inside the fine pass's window and slices
+    let slicing = AxialSlicing::of(g);
+    let spec = &models.cta.card().input;
+    let frame = SliceFrame::new(
+        g,
+        &slicing,
+        spec.input_size,
+        spec.input_spacing,
+        seg.location.centre_uv,
+    );
+    let (us, vs) = frame.covered();
+    let [nx, ny, _] = g.dims;
+    let (mut inside, mut all) = (0usize, 0usize);
+    for (o, _) in truth
+        .data
+        .iter()
+        .enumerate()
+        .filter(|(_, &l)| l == CTA_LV_LABEL)
+    {
+        let ijk = [o % nx, o / nx % ny, o / (nx * ny)];
+        all += 1;
+        if seg.location.slices.contains(&ijk[slicing.slice_axis])
+            && us.contains(&ijk[slicing.column_axis])
+            && vs.contains(&ijk[slicing.row_axis])
+        {
+            inside += 1;
+        }
+    }
+    let covered = inside as f64 / all.max(1) as f64;
+    // in-plane distance of the window centre from the LV centre (truth LV voxels'
+    // centroid when the case gives no centre)
+    let lv_centre = lv_centre.unwrap_or_else(|| {
+        let mut sum = Vector3::zeros();
+        for (o, _) in truth
+            .data
+            .iter()
+            .enumerate()
+            .filter(|(_, &l)| l == CTA_LV_LABEL)
+        {
+            let ijk = Point3::new(
+                (o % nx) as f64,
+                (o / nx % ny) as f64,
+                (o / (nx * ny)) as f64,
+            );
+            sum += g.index_to_point(&ijk).coords;
+        }
+        sum / all.max(1) as f64
+    });
+    let c = Point3::from(seg.location.centre_mm);
+    let axis: Vector3<f64> = g.direction_matrix().column(slicing.slice_axis).into_owned();
+    let d = c.coords - lv_centre;
+    let err = (d - axis * d.dot(&axis)).norm();
+    println!(
+        "{name:<18} {index:>4}  {lv:>7.3}  {rv:>7.3}  {surf:>10.2}  {covered:>7.3}  {err:>12.1}  {:>6}  {seconds:>7.2}{}",
+        seg.location.slices.len(),
+        if seg.location.refitted { "  refitted" } else { "" }
+    );
+    if err > 40.0 || lv < 0.9 {
+        for c in &seg.location.candidates {
+            let d = (Point3::from(c.centroid_mm) - Point3::from(lv_centre)).norm();
+            println!(
+                "    candidate LV {:.0} ml, RV {:.0} ml, {d:.0} mm from the LV centre",
+                c.lv_ml, c.rv_ml
+            );
         }
     }
 }

@@ -209,6 +209,9 @@ fn cta_without_a_heart_is_a_clear_not_found_error() {
         Err(SegmentationError::NotFound { structure }) => {
             assert!(structure.starts_with("heart"), "{structure}")
         }
-        other => panic!("expected no heart, got {:?}", other.map(|s| s.lv_surface.len())),
+        other => panic!(
+            "expected no heart, got {:?}",
+            other.map(|s| s.lv_surface.len())
+        ),
     }
 }

@@ -11,9 +11,9 @@
 //! keeps its largest 3D component and has its holes filled.
 
 use super::card::{InputSpec, ModelCard};
+use super::locate::{locate_heart, HeartLocation, LocatorParams};
 use super::morphology::{fill_holes, keep_largest_component};
 use super::runtime::{ModelVersion, Models};
-use super::locate::{locate_heart, HeartLocation, LocatorParams};
 use super::slices::{AxialSlicing, SliceFrame};
 use super::surface::{downsample_uniform, surface_points};
 use super::{SegmentOptions, SegmentationError};
@@ -460,7 +460,13 @@ mod tests {
     fn voxels_beyond_an_off_centre_window_are_background() {
         let g = Geometry::axis_aligned([100, 100, 1], [1.0; 3], [0.0; 3]).unwrap();
         // 32 × 2 mm window centred at (20, 75): covers i −12..=52, j 43..=107 (clipped)
-        let frame = SliceFrame::new(&g, &AxialSlicing::of(&g), [32, 32], [2.0, 2.0], [20.0, 75.0]);
+        let frame = SliceFrame::new(
+            &g,
+            &AxialSlicing::of(&g),
+            [32, 32],
+            [2.0, 2.0],
+            [20.0, 75.0],
+        );
         let probs: Vec<f32> = (0..3 * 32 * 32)
             .map(|p| if p / 1024 == 1 { 0.8 } else { 0.1 })
             .collect();

@@ -334,7 +334,13 @@ mod tests {
 
     #[test]
     fn tiles_cover_the_field_with_every_point_in_the_inner_half_of_one() {
-        for (n, sp) in [(512usize, 0.78f64), (300, 1.0), (128, 1.6), (100, 3.0), (777, 0.5)] {
+        for (n, sp) in [
+            (512usize, 0.78f64),
+            (300, 1.0),
+            (128, 1.6),
+            (100, 3.0),
+            (777, 0.5),
+        ] {
             let window = 204.8;
             let centres = tile_centres(n, sp, window);
             let extent = n as f64 * sp;
@@ -484,7 +490,11 @@ mod tests {
             assert!(zl <= 35.0 && zh >= 85.0, "{axes:?}: {zl}..{zh}");
             assert!(loc.slices.len() < 60, "{axes:?}: {:?}", loc.slices);
             // 4/3 π 25³ = 65 ml, on the coarse grid within a third
-            assert!((loc.coarse_lv_ml - 65.4).abs() < 22.0, "{}", loc.coarse_lv_ml);
+            assert!(
+                (loc.coarse_lv_ml - 65.4).abs() < 22.0,
+                "{}",
+                loc.coarse_lv_ml
+            );
         }
     }
 
@@ -509,13 +519,18 @@ mod tests {
         let (g, data) = volume([(0, 1.0), (1, 1.0), (2, 1.0)], &[lone, lv, rv]);
         let loc = locate(&g, &data).unwrap();
         assert!(
-            (loc.centre_mm[0] - centre[0]).abs() <= 3.2 && (loc.centre_mm[1] - centre[1]).abs() <= 3.2,
+            (loc.centre_mm[0] - centre[0]).abs() <= 3.2
+                && (loc.centre_mm[1] - centre[1]).abs() <= 3.2,
             "{:?}",
             loc.centre_mm
         );
         // the lone ball is the other candidate, with more LV
         assert_eq!(loc.candidates.len(), 2);
-        assert!(loc.candidates[1].lv_ml > 2.0 * loc.candidates[0].lv_ml, "{:?}", loc.candidates);
+        assert!(
+            loc.candidates[1].lv_ml > 2.0 * loc.candidates[0].lv_ml,
+            "{:?}",
+            loc.candidates
+        );
         assert_eq!(loc.candidates[1].rv_ml, 0.0);
     }
 }

@@ -410,8 +410,7 @@ mod tests {
     }
 
     #[test]
-    fn feet_first_negative_step_and_sagittal_stacks_show_left_along_columns_posterior_along_rows(
-    ) {
+    fn feet_first_negative_step_and_sagittal_stacks_show_left_along_columns_posterior_along_rows() {
         // feet-first (x and z flipped), a negative z step, and a stack whose k runs L/R
         for axes in [
             [(0, -1.0), (1, 1.0), (2, -1.0)],
@@ -467,7 +466,11 @@ mod tests {
         let (us, vs) = f.covered();
         assert_eq!((us, vs), (10..31, 60..80));
         for u in [9.0, 10.0, 30.0, 31.0] {
-            assert_eq!(f.network_tap(u, 65.0).is_some(), (10.0..=30.0).contains(&u), "{u}");
+            assert_eq!(
+                f.network_tap(u, 65.0).is_some(),
+                (10.0..=30.0).contains(&u),
+                "{u}"
+            );
         }
     }
 }
