@@ -422,11 +422,12 @@ mod tests {
         (g, data)
     }
 
-    /// An LV ball (class 1, 25 mm) with an RV ball (class 2, 20 mm) beside it.
+    /// An LV ball (class 1, 25 mm) with an RV ball (class 2, 20 mm) overlapping it
+    /// (centres 41 mm apart), as the ventricles touch at the septum.
     fn heart(centre: [f64; 3]) -> [([f64; 3], f64, f32); 2] {
         [
             (centre, 25.0, 1.0),
-            ([centre[0] - 45.0, centre[1] - 20.0, centre[2]], 20.0, 0.7),
+            ([centre[0] - 38.0, centre[1] - 15.0, centre[2]], 20.0, 0.7),
         ]
     }
 
