@@ -142,7 +142,7 @@ pub fn run_eval(args: &EvalSegmentationArgs) -> Result<()> {
         |c| {
             let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
             eprintln!(
-                "{}: CTA {:?} LV dice {} RV dice {} LV surface {} mm ({:.2} s) | SPECT {:?} LV dice {} epicardium {} mm ({:.2} s){}",
+                "{}: CTA {:?} LV dice {} RV dice {} LV surface {} mm ({:.2} s) | SPECT {:?} LV dice {} epicardium {} mm axis {}° apex {} mm ({:.2} s){}",
                 c.case,
                 c.cta_dims,
                 f(c.cta_lv_dice),
@@ -152,6 +152,8 @@ pub fn run_eval(args: &EvalSegmentationArgs) -> Result<()> {
                 c.spect_dims,
                 f(c.spect_lv_dice),
                 f(c.spect_lv_surface.map(|s| s.mean_mm)),
+                f(c.spect_axis_error_deg),
+                f(c.spect_apex_error_mm),
                 c.spect_seconds,
                 c.error.as_ref().map(|e| format!(" ERROR {e}")).unwrap_or_default()
             );

@@ -3,8 +3,8 @@
 
 use super::cta::{segment_cta, CTA_LV_LABEL, CTA_RV_LABEL};
 use super::dataset::{
-    cohort_cases, cta_samples, spect_samples, write_samples, DatasetError, LabelledCase, Samples,
-    TrainingSpec,
+    cohort_cases, cta_samples, spect_samples, write_samples, DatasetError, LabelledCase, LvTruth,
+    Samples, TrainingSpec,
 };
 use super::evaluate::{dice, surface_distance, SurfaceDistance};
 use super::polar::{epicardial_boundary, sample_polar_stack, PolarGrid};
@@ -157,6 +157,11 @@ pub struct CaseEvaluation {
     pub cta_rv_surface: Option<SurfaceDistance>,
     /// Distance of the SPECT polar epicardium to the truth myocardium's outer surface.
     pub spect_lv_surface: Option<SurfaceDistance>,
+    /// Angle (degrees) between the found SPECT LV long axis and the truth's
+    /// (apex → base centre).
+    pub spect_axis_error_deg: Option<f64>,
+    /// Distance (mm) of the found SPECT LV apex from the truth epicardial apex.
+    pub spect_apex_error_mm: Option<f64>,
     /// Wall time of CTA segmentation (inference + post-processing + surfaces), s.
     pub cta_seconds: f64,
     /// Wall time of SPECT segmentation, s.
@@ -182,6 +187,12 @@ pub struct CohortEvaluation {
     pub mean_cta_lv_surface_mm: Option<f64>,
     /// Mean of the per-case mean SPECT LV epicardial surface distances, mm.
     pub mean_spect_lv_surface_mm: Option<f64>,
+    /// Mean SPECT LV axis error, degrees.
+    pub mean_spect_axis_error_deg: Option<f64>,
+    /// Mean SPECT LV apex error, mm.
+    pub mean_spect_apex_error_mm: Option<f64>,
+    /// Cases where a stage failed (each also carries its `error`).
+    pub failures: usize,
     /// Mean CTA segmentation time, s.
     pub mean_cta_seconds: f64,
     /// Mean SPECT segmentation time, s.
@@ -207,6 +218,18 @@ fn spect_truth_epicardium(
     epicardial_boundary(frame, grid, &polar)
 }
 
+/// Axis angle (degrees) and apex distance (mm) of a found LV frame from the truth.
+pub fn frame_error(frame: &super::LvFrame, truth: &LvTruth) -> (f64, f64) {
+    let true_axis = (truth.base_centre - truth.apex).normalize();
+    let angle = frame
+        .axis
+        .dot(&true_axis)
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees();
+    (angle, (frame.apex - truth.apex).norm())
+}
+
 /// Segments every case with `models` and compares with its truth.
 ///
 /// # Errors
@@ -230,6 +253,8 @@ pub fn evaluate_cohort(
             cta_lv_surface: None,
             cta_rv_surface: None,
             spect_lv_surface: None,
+            spect_axis_error_deg: None,
+            spect_apex_error_mm: None,
             cta_seconds: 0.0,
             spect_seconds: 0.0,
             error: None,
@@ -258,6 +283,11 @@ pub fn evaluate_cohort(
             Ok(seg) => {
                 e.spect_seconds = t.elapsed().as_secs_f64();
                 e.spect_lv_dice = dice(&seg.labels.data, &case.spect_labels.data, SPECT_LV_LABEL);
+                if let Some(truth) = &case.spect_lv_truth {
+                    let (angle, apex) = frame_error(&seg.frame, truth);
+                    e.spect_axis_error_deg = Some(angle);
+                    e.spect_apex_error_mm = Some(apex);
+                }
                 // segment_spect has accepted this card, so the grid exists
                 if let Ok(grid) = spect_polar_grid(&models.spect.card().input, "spect") {
                     let truth = spect_truth_epicardium(&case, &seg.frame, &grid);
@@ -281,6 +311,9 @@ pub fn evaluate_cohort(
         mean_spect_lv_dice: mean(cases.iter().map(|c| c.spect_lv_dice)),
         mean_cta_lv_surface_mm: mean(cases.iter().map(|c| c.cta_lv_surface.map(|s| s.mean_mm))),
         mean_spect_lv_surface_mm: mean(cases.iter().map(|c| c.spect_lv_surface.map(|s| s.mean_mm))),
+        mean_spect_axis_error_deg: mean(cases.iter().map(|c| c.spect_axis_error_deg)),
+        mean_spect_apex_error_mm: mean(cases.iter().map(|c| c.spect_apex_error_mm)),
+        failures: cases.iter().filter(|c| c.error.is_some()).count(),
         mean_cta_seconds: cases.iter().map(|c| c.cta_seconds).sum::<f64>() / n,
         mean_spect_seconds: cases.iter().map(|c| c.spect_seconds).sum::<f64>() / n,
         cases,

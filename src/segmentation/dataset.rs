@@ -12,7 +12,8 @@ use super::slices::SliceFrame;
 use super::spect::{spect_network_input, SPECT_CLASSES, SPECT_LV_LABEL};
 use super::SegmentationError;
 use crate::imaging::{read_nifti, ImagingError, LoadOptions, Volume};
-use crate::phantom::{cohort_case_seed, generate, PhantomConfig, PhantomError, Preset};
+use crate::phantom::{cohort_case_seed, generate, PhantomConfig, PhantomError, Preset, Truth};
+use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -30,6 +31,28 @@ pub struct LabelledCase {
     pub spect: Volume<f32>,
     /// SPECT truth: 0 background, 1 LV myocardium.
     pub spect_labels: Volume<u8>,
+    /// The truth LV apex and base centre in SPECT world (from `truth.json`; `None`
+    /// for a folder without one).
+    pub spect_lv_truth: Option<LvTruth>,
+}
+
+/// The truth LV long axis of a SPECT study (LPS mm, SPECT world).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LvTruth {
+    /// Epicardial apex.
+    pub apex: Point3<f64>,
+    /// Centre of the base plane.
+    pub base_centre: Point3<f64>,
+}
+
+impl LvTruth {
+    fn from_truth(truth: &Truth) -> Self {
+        let s = &truth.landmarks.spect;
+        LvTruth {
+            apex: Point3::from(s.apex_mm),
+            base_centre: Point3::from(s.base_centre_mm),
+        }
+    }
 }
 
 /// Why a case could not be read or made.
@@ -119,6 +142,9 @@ impl LabelledCase {
             cta_labels: labels_from(read("cta_labels.nii.gz")?, dir, "cta_labels.nii.gz", 2)?,
             spect: read("spect.nii.gz")?,
             spect_labels: labels_from(read("spect_labels.nii.gz")?, dir, "spect_labels.nii.gz", 1)?,
+            spect_lv_truth: Truth::load(&dir.join("truth.json"))
+                .ok()
+                .map(|t| LvTruth::from_truth(&t)),
         })
     }
 
@@ -136,6 +162,7 @@ impl LabelledCase {
             cta_labels: p.cta_labels,
             spect: p.spect,
             spect_labels: p.spect_labels,
+            spect_lv_truth: Some(LvTruth::from_truth(&p.truth)),
         })
     }
 }

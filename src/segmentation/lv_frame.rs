@@ -1,39 +1,18 @@
-//! The LV's own frame in a SPECT short-axis volume: centre, long axis, apex and base
-//! (paper section 2.2.1, first step).
+//! The LV's own frame in a SPECT volume: centre, long axis, apex and base (paper
+//! section 2.2.1, first step), in LPS mm whatever the study's grid orientation.
 //!
-//! High-uptake voxels (≥ half the robust maximum, largest component) are the
-//! myocardium. In a short-axis (SAX) reconstruction each slice cuts the LV as a
-//! ring or disc centred on the long axis, so a line through the per-slice uptake
-//! centroids is the long axis — robust where a PCA of the whole shell is not (a
-//! shell cut at its equator has nearly equal variances). The apex is the closed
-//! end: walking along the axis from the centre, that direction meets myocardium,
-//! the other leaves through the open base.
+//! [`lv_locate`](super::lv_locate) finds the myocardial wall (a hollow cup chosen by
+//! a shape prior among uptake regions at many levels) and its long axis (the line
+//! about which the wall is most nearly a surface of revolution). Here the axis is
+//! refitted on the wall cut at half its own peak, the apex is its closed end, and
+//! apex, base and centre are placed as the polar U-Net was trained on: epicardial
+//! apex and base are the wall's extremes along the axis, the centre midway.
 
-use super::morphology::{keep_largest_component, label_components};
+use super::lv_locate::{fit_axis, locate_lv, AxisLine, WORK_SPACING_MM};
 use super::SegmentationError;
 use crate::imaging::Volume;
-use nalgebra::{Matrix3, Point3, SymmetricEigen, Unit, Vector3};
+use nalgebra::{Point3, Unit, Vector3};
 use serde::{Deserialize, Serialize};
-
-/// Fraction of the robust maximum above which a voxel counts as myocardium.
-pub const UPTAKE_THRESHOLD: f32 = 0.5;
-
-/// Largest extent (mm, along any grid axis) of an uptake region taken for the LV
-/// myocardium; an adult LV is at most about 100 mm long.
-pub const MAX_LV_EXTENT_MM: f64 = 150.0;
-
-/// Fewest myocardial voxels accepted; fewer means no LV is visible.
-pub const MIN_MYOCARDIUM_VOXELS: usize = 20;
-
-/// Smallest uptake region (ml) taken for the LV myocardium: a normal LV wall
-/// holds 90–150 ml, and even a wall cut by severe defects keeps tens of ml;
-/// smaller hollow regions are noise speckle (26-connected count noise forms
-/// small rings).
-pub const MIN_LV_REGION_ML: f64 = 20.0;
-
-/// Farthest an LV candidate's centroid may lie from the grid centre (mm): SAX
-/// reconstructions are centred on the LV.
-pub const MAX_LV_OFFSET_MM: f64 = 60.0;
 
 /// The LV frame in LPS mm.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -88,276 +67,96 @@ impl LvFrame {
     }
 }
 
-/// The 99.5th percentile of positive finite values (robust against hot voxels), 0
-/// when there are none.
-pub fn robust_max(values: &[f32]) -> f32 {
-    let mut v: Vec<f32> = values
-        .iter()
-        .copied()
-        .filter(|x| x.is_finite() && *x > 0.0)
-        .collect();
-    if v.is_empty() {
+/// The p-quantile (0–1) of the finite values (0 when there are none).
+fn quantile_f32(values: &mut [f32], p: f64) -> f32 {
+    if values.is_empty() {
         return 0.0;
     }
-    let at = ((v.len() - 1) as f64 * 0.995).round() as usize;
-    let (_, x, _) = v.select_nth_unstable_by(at, f32::total_cmp);
+    let at = ((values.len() - 1) as f64 * p).round() as usize;
+    let (_, x, _) = values.select_nth_unstable_by(at, f32::total_cmp);
     *x
 }
 
-/// Fractions of the robust maximum tried, in order, when looking for the LV: low
-/// first, because other organs (liver, gut) can outshine the LV.
-pub const CANDIDATE_THRESHOLDS: [f32; 6] = [0.25, 0.3, 0.35, 0.4, 0.5, 0.6];
-
-/// Tried only when no [`CANDIDATE_THRESHOLDS`] region is hollow: with severe
-/// defects in every territory the wall is barely brighter than the blurred
-/// cavity, which fills in at every lower threshold (the 60-case evaluation's
-/// case_019: LAD, LCX and RCA defects of severity ≈ 0.65, 14.6 mm FWHM; its LV
-/// becomes hollow only at 0.8 of the volume's robust maximum).
-pub const FALLBACK_THRESHOLDS: [f32; 3] = [0.7, 0.8, 0.9];
-
-/// The LV myocardium in a SPECT volume as a 0/1 mask, or `None` when no uptake
-/// region looks like an LV.
-///
-/// Uptake regions (≥ one of [`CANDIDATE_THRESHOLDS`] of the volume's robust maximum)
-/// are candidates; the LV is the largest *hollow* one — its centroid lies in its cavity,
-/// not in its wall — which tells the myocardial cup from solid organs such as the
-/// liver. Its wall is then cut at [`UPTAKE_THRESHOLD`] of the LV's own peak, so a
-/// brighter organ does not set the LV threshold.
-pub fn myocardium_mask(spect: &Volume<f32>, volume_peak: f32) -> Option<(Volume<u8>, f32)> {
-    // every threshold proposes its best region; the one nearest the grid centre
-    // wins (to the voxel), the lower threshold on ties — a low threshold may merge
-    // the LV with the body, a high one may break a defect wall apart
-    let voxel = g_min_spacing(spect);
-    let nearest_centre = |thresholds: &[f32]| {
-        thresholds
-            .iter()
-            .filter_map(|&t| hollow_region(spect, t * volume_peak))
-            .min_by(|a, b| (a.2 / voxel).round().total_cmp(&(b.2 / voxel).round()))
-            .map(|(mask, peak, _)| (mask, peak))
-    };
-    nearest_centre(&CANDIDATE_THRESHOLDS).or_else(|| nearest_centre(&FALLBACK_THRESHOLDS))
-}
-
-fn g_min_spacing(v: &Volume<f32>) -> f64 {
-    v.geometry
-        .spacing
-        .iter()
-        .copied()
-        .fold(f64::INFINITY, f64::min)
-}
-
-/// The sizeable hollow region of voxels ≥ `threshold` nearest the grid centre, with
-/// its wall cut at [`UPTAKE_THRESHOLD`] of its own peak; also returns that peak and
-/// the region's distance from the grid centre (mm).
-fn hollow_region(spect: &Volume<f32>, threshold: f32) -> Option<(Volume<u8>, f32, f64)> {
-    let g = &spect.geometry;
-    let [nx, ny, _] = g.dims;
-    let candidate: Vec<bool> = spect
-        .data
-        .iter()
-        .map(|&v| v.is_finite() && v >= threshold)
-        .collect();
-    let (id, sizes) = label_components(&candidate, g.dims);
-    let mut sums = vec![[0.0f64; 3]; sizes.len()];
-    let mut lo = vec![[usize::MAX; 3]; sizes.len()];
-    let mut hi = vec![[0usize; 3]; sizes.len()];
-    for (v, &c) in id.iter().enumerate() {
-        if c != 0 {
-            let ijk = [v % nx, (v / nx) % ny, v / (nx * ny)];
-            let c = c as usize;
-            for a in 0..3 {
-                sums[c][a] += ijk[a] as f64;
-                lo[c][a] = lo[c][a].min(ijk[a]);
-                hi[c][a] = hi[c][a].max(ijk[a]);
-            }
-        }
-    }
-    // a heart-sized region inside the field of view (the body outline reaches the
-    // border and is hollow too)
-    let heart_sized = |c: usize| -> bool {
-        (0..3).all(|a| {
-            lo[c][a] > 0
-                && hi[c][a] + 1 < g.dims[a]
-                && (hi[c][a] - lo[c][a]) as f64 * g.spacing[a] <= MAX_LV_EXTENT_MM
-        })
-    };
-    let hollow = |c: usize| -> bool {
-        let n = sizes[c] as f64;
-        let at: [usize; 3] = std::array::from_fn(|a| (sums[c][a] / n).round() as usize);
-        id[g.offset(at[0], at[1], at[2])] as usize != c
-    };
-    let centre: [f64; 3] = std::array::from_fn(|a| (g.dims[a] as f64 - 1.0) / 2.0);
-    let off_centre = |c: usize| -> f64 {
-        let n = sizes[c] as f64;
-        let d = Vector3::from_fn(|a, _| (sums[c][a] / n - centre[a]) * g.spacing[a]);
-        d.norm()
-    };
-    let voxel_ml = g.spacing.iter().product::<f64>() / 1000.0;
-    // regression (case_054 of the 60-case evaluation): without the size and
-    // position rules a small speckle ring far off centre was taken
-    let plausible = |c: usize| -> bool {
-        sizes[c] as f64 * voxel_ml >= MIN_LV_REGION_ML && off_centre(c) <= MAX_LV_OFFSET_MM
-    };
-    let hollows: Vec<usize> = (1..sizes.len())
-        .filter(|&c| {
-            sizes[c] >= MIN_MYOCARDIUM_VOXELS && heart_sized(c) && plausible(c) && hollow(c)
-        })
-        .collect();
-    let largest = hollows.iter().map(|&c| sizes[c]).max()?;
-    // SAX reconstructions are centred on the LV: of the sizeable hollow regions,
-    // the one nearest the grid centre
-    let lv = hollows
-        .into_iter()
-        .filter(|&c| sizes[c] * 10 >= largest)
-        .min_by(|&a, &b| off_centre(a).total_cmp(&off_centre(b)))?;
-    let distance = off_centre(lv);
-    // the LV's own peak sets its wall threshold
-    let mut values: Vec<f32> = (0..id.len())
-        .filter(|&v| id[v] as usize == lv)
-        .map(|v| spect.data[v])
-        .collect();
-    let at = ((values.len() - 1) as f64 * 0.99).round() as usize;
-    let (_, lv_peak, _) = values.select_nth_unstable_by(at, f32::total_cmp);
-    let lv_peak = *lv_peak;
-    let threshold = UPTAKE_THRESHOLD * lv_peak;
-    let mut mask = Volume::filled(g.clone(), 0u8);
-    for ((m, &c), &value) in mask.data.iter_mut().zip(&id).zip(&spect.data) {
-        if c as usize == lv && value >= threshold {
-            *m = 1;
-        }
-    }
-    keep_largest_component(&mut mask, 1);
-    let kept = mask.data.iter().filter(|&&m| m == 1).count();
-    (kept >= MIN_MYOCARDIUM_VOXELS).then_some((mask, lv_peak, distance))
-}
-
-/// Finds the LV frame of a SPECT SAX volume.
+/// Finds the LV frame of a SPECT volume of any orientation (short-axis with any
+/// direction cosines, or transaxial).
 ///
 /// # Errors
-/// [`SegmentationError::NotFound`] when there is no uptake or too little to fit an
-/// axis.
+/// [`SegmentationError::LvNotFound`] with the reason when no region of the study
+/// looks like an LV myocardium.
 pub fn find_lv_frame(spect: &Volume<f32>) -> Result<LvFrame, SegmentationError> {
-    let not_found = || SegmentationError::NotFound {
-        structure: "LV myocardium (SPECT uptake)".into(),
+    let located = locate_lv(spect).map_err(|e| SegmentationError::LvNotFound { reason: e.reason })?;
+    let work = &located.work.geometry;
+    let [wx, wy, _] = work.dims;
+    let to_point = |v: usize| {
+        work.index_to_point(&Point3::new(
+            (v % wx) as f64,
+            ((v / wx) % wy) as f64,
+            (v / (wx * wy)) as f64,
+        ))
     };
-    let g = &spect.geometry;
-    let peak = robust_max(&spect.data);
-    if peak <= 0.0 {
-        return Err(not_found());
-    }
-    let (mask, peak_counts) = myocardium_mask(spect, peak).ok_or_else(not_found)?;
-    let [nx, ny, _] = g.dims;
-    let points: Vec<Point3<f64>> = (0..g.voxel_count())
-        .filter(|&v| mask.data[v] == 1)
-        .map(|v| {
-            let (i, j, k) = (v % nx, (v / nx) % ny, v / (nx * ny));
-            g.index_to_point(&Point3::new(i as f64, j as f64, k as f64))
-        })
-        .collect();
-    let k_axis = Unit::new_normalize(g.direction_matrix().column(2).into_owned());
-    let weighted: Vec<(Point3<f64>, f64)> = points.iter().map(|p| (*p, 1.0)).collect();
-    // the shell is a body of revolution: its centroid is on the axis, and the axis is
-    // the eigenvector of the second moments whose eigenvalue differs from the other two
-    let through = weighted_mean(&weighted).ok_or_else(not_found)?;
-    let axis_k = symmetry_axis_near(&weighted, &through, &k_axis).unwrap_or(k_axis);
-    let (mut t_min, mut t_max) = (f64::INFINITY, f64::NEG_INFINITY);
-    for p in &points {
-        let t = (p - through).dot(&axis_k);
-        t_min = t_min.min(t);
-        t_max = t_max.max(t);
-    }
-    let at = |t: f64| through + axis_k.as_ref() * t;
-    let mid = at(0.5 * (t_min + t_max));
-    // the closed end (apex) is where the axis line itself meets myocardium
-    let meets = |direction: f64| -> bool {
-        let step = g.spacing.iter().copied().fold(f64::INFINITY, f64::min) * 0.5;
-        let half = 0.5 * (t_max - t_min);
-        let mut t = step;
-        while t <= half + step {
-            let idx = g.point_to_index(&(mid + axis_k.as_ref() * (direction * t)));
-            let r: [i64; 3] = std::array::from_fn(|a| idx[a].round() as i64);
-            if (0..3).all(|a| r[a] >= 0 && (r[a] as usize) < g.dims[a])
-                && *mask.at(r[0] as usize, r[1] as usize, r[2] as usize) == 1
-            {
-                return true;
-            }
-            t += step;
-        }
-        false
-    };
-    // SAX convention puts the apex at low k; the line test overrides it when decisive
-    let apex_at_high_k = meets(1.0) && !meets(-1.0);
-    let (apex, base) = if apex_at_high_k {
-        (at(t_max), at(t_min))
+    let wall: Vec<Point3<f64>> = located.wall.iter().map(|&v| to_point(v)).collect();
+    let chosen = located.measures.axis;
+    let (axis_line, _) = fit_axis(&wall, &chosen);
+    // keep the chosen apex end (the refit moves the line by a few degrees at most)
+    let direction = if axis_line.direction.dot(&chosen.direction) < 0.0 {
+        -axis_line.direction
     } else {
-        (at(t_min), at(t_max))
+        axis_line.direction
     };
+    let line = AxisLine {
+        point: axis_line.point,
+        direction,
+    };
+    let ts: Vec<f64> = wall
+        .iter()
+        .map(|p| (p - line.point).dot(&line.direction))
+        .collect();
+    // the wall voxels' centres are up to half a work voxel inside its extremes
+    let half = 0.5 * WORK_SPACING_MM;
+    let t_min = ts.iter().copied().fold(f64::INFINITY, f64::min) - half;
+    let t_max = ts.iter().copied().fold(f64::NEG_INFINITY, f64::max) + half;
+    let at = |t: f64| line.point + line.direction.as_ref() * t;
+    let (apex, base) = if located.measures.apex_at_low_t {
+        (at(t_min), at(t_max))
+    } else {
+        (at(t_max), at(t_min))
+    };
+    let mid = at(0.5 * (t_min + t_max));
+    // the counts of the study's own voxels that fall in the chosen region
+    let g = &spect.geometry;
+    let mut in_region = vec![false; work.voxel_count()];
+    for &v in &located.region {
+        in_region[v] = true;
+    }
+    let to_work = work.world_to_index() * g.index_to_world();
+    let [nx, ny, _] = g.dims;
+    let mut counts: Vec<f32> = (0..g.voxel_count())
+        .filter(|&v| {
+            let q = to_work.transform_point(&Point3::new(
+                (v % nx) as f64,
+                ((v / nx) % ny) as f64,
+                (v / (nx * ny)) as f64,
+            ));
+            let r: [i64; 3] = std::array::from_fn(|a| q[a].round() as i64);
+            (0..3).all(|a| r[a] >= 0 && (r[a] as usize) < work.dims[a])
+                && in_region[work.offset(r[0] as usize, r[1] as usize, r[2] as usize)]
+        })
+        .map(|v| spect.data[v])
+        .filter(|x| x.is_finite())
+        .collect();
+    let peak_counts = quantile_f32(&mut counts, 0.99);
+    if !(peak_counts > 0.0) {
+        return Err(SegmentationError::LvNotFound {
+            reason: "the LV-shaped region holds no counts on the study's own grid".into(),
+        });
+    }
     let axis = Unit::new_normalize(base - apex);
     let i_axis = g.direction_matrix().column(0).into_owned();
-    Ok(LvFrame::from_axis(
-        mid,
-        axis,
-        i_axis,
-        apex,
-        base,
-        peak_counts,
-    ))
+    Ok(LvFrame::from_axis(mid, axis, i_axis, apex, base, peak_counts))
 }
 
-fn weighted_mean(points: &[(Point3<f64>, f64)]) -> Option<Point3<f64>> {
-    let w: f64 = points.iter().map(|p| p.1).sum();
-    if w <= 0.0 {
-        return None;
-    }
-    Some(Point3::from(
-        points
-            .iter()
-            .fold(Vector3::zeros(), |s, (p, pw)| s + p.coords * *pw)
-            / w,
-    ))
-}
-
-/// Largest angle (degrees) between the SAX axis and an accepted symmetry axis.
-pub const MAX_AXIS_TILT_DEG: f64 = 35.0;
-
-/// Smallest relative gap between the axis eigenvalue and the other two for the
-/// axis to count as distinct (below it the second moments are nearly isotropic and
-/// their eigenvectors meaningless).
-const MIN_EIGENVALUE_GAP: f64 = 0.08;
-
-/// The eigenvector of the points' second moments nearest `k_axis`, oriented like it,
-/// when it is a distinct symmetry axis within [`MAX_AXIS_TILT_DEG`] of `k_axis`.
-fn symmetry_axis_near(
-    points: &[(Point3<f64>, f64)],
-    mean: &Point3<f64>,
-    k_axis: &Unit<Vector3<f64>>,
-) -> Option<Unit<Vector3<f64>>> {
-    let w: f64 = points.iter().map(|p| p.1).sum();
-    let mut cov = Matrix3::zeros();
-    for (p, pw) in points {
-        let d = p - mean;
-        cov += d * d.transpose() * (*pw / w);
-    }
-    let eig = SymmetricEigen::new(cov);
-    let best = (0..3).max_by(|&a, &b| {
-        eig.eigenvectors
-            .column(a)
-            .dot(k_axis)
-            .abs()
-            .total_cmp(&eig.eigenvectors.column(b).dot(k_axis).abs())
-    })?;
-    let lambda = eig.eigenvalues;
-    let scale = lambda.amax();
-    let gap = (0..3)
-        .filter(|&j| j != best)
-        .map(|j| (lambda[best] - lambda[j]).abs())
-        .fold(f64::INFINITY, f64::min)
-        / scale.max(f64::MIN_POSITIVE);
-    let d = Unit::new_normalize(eig.eigenvectors.column(best).into_owned());
-    let cos = d.dot(k_axis);
-    let tilt = cos.abs().clamp(-1.0, 1.0).acos().to_degrees();
-    (gap > MIN_EIGENVALUE_GAP && tilt <= MAX_AXIS_TILT_DEG).then(|| if cos < 0.0 { -d } else { d })
-}
+#[cfg(test)]
+mod realistic_tests;
 
 #[cfg(test)]
 pub(crate) mod tests {
@@ -543,7 +342,7 @@ pub(crate) mod tests {
         let g = Geometry::axis_aligned([8; 3], [4.0; 3], [0.0; 3]).unwrap();
         assert!(matches!(
             find_lv_frame(&Volume::filled(g, 0.0)),
-            Err(SegmentationError::NotFound { .. })
+            Err(SegmentationError::LvNotFound { .. })
         ));
     }
 }

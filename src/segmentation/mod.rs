@@ -4,7 +4,8 @@
 //! - [`runtime`]: the ONNX Runtime library (loaded at run time), sessions, pools.
 //! - [`card`]: model cards (sha256-pinned model files, input contract).
 //! - [`cta`]: slice-wise CTA inference ([`slices`] maps slices ↔ network pixels).
-//! - [`spect`]: SPECT LV frame ([`lv_frame`]), long-axis polar images ([`polar`]).
+//! - [`spect`]: SPECT LV frame ([`lv_frame`], found by [`lv_locate`] in any grid
+//!   orientation), long-axis polar images ([`polar`]).
 //! - [`morphology`]: largest component, hole filling; [`surface`]: point clouds.
 //! - [`evaluate`]: Dice and surface distance against the phantom's truth.
 //! - [`cli`]: `cardiofuse eval segmentation`, `cardiofuse segmentation dataset`.
@@ -16,6 +17,7 @@ pub mod cta;
 pub mod dataset;
 pub mod evaluate;
 pub mod lv_frame;
+pub mod lv_locate;
 pub mod morphology;
 pub mod polar;
 pub mod runtime;
@@ -57,6 +59,14 @@ pub enum SegmentationError {
     NotFound {
         /// What is missing.
         structure: String,
+    },
+    /// No region of the SPECT study looks like an LV myocardium (a hollow, closed-apex
+    /// cup of LV size) at any uptake level: the study shows no LV (wrong study, an
+    /// empty field of view, a failed acquisition). Check the upload.
+    #[error("LV finding: no LV myocardium in the SPECT study: {reason}")]
+    LvNotFound {
+        /// What the finder saw instead.
+        reason: String,
     },
     /// The job was cancelled.
     #[error("segmentation was cancelled")]

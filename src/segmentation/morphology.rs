@@ -160,6 +160,12 @@ pub fn label_components(inside: &[bool], dims: [usize; 3]) -> (Vec<u32>, Vec<usi
     components(inside, dims, &neighbours_26())
 }
 
+/// The 6-connected (face) components of `inside`, as [`label_components`]: regions
+/// that touch only along an edge or a corner stay apart.
+pub fn label_face_components(inside: &[bool], dims: [usize; 3]) -> (Vec<u32>, Vec<usize>) {
+    components(inside, dims, &FACE_NEIGHBOURS)
+}
+
 /// Keeps only the largest 26-connected component of voxels equal to `label`; the
 /// other voxels of that label become 0. Returns the number of voxels removed.
 ///
