@@ -47,11 +47,14 @@ pub const LEVELS: [f32; 13] = [
     0.08, 0.11, 0.14, 0.18, 0.22, 0.27, 0.33, 0.4, 0.48, 0.57, 0.67, 0.78, 0.88,
 ];
 
-/// Radius (mm) of the ball whose opening removes thick (non-wall) uptake.
-pub const THIN_RADIUS_MM: f64 = 18.0;
+/// Radii (mm) of the balls whose openings remove thick (non-wall) uptake; each
+/// level is opened with both. The larger keeps a wall blurred to 36 mm at low
+/// levels; the smaller also cuts off a bowel focus of 25–35 mm stuck to the wall
+/// (which the larger leaves, making the LV look long and open).
+pub const THIN_RADII_MM: [f64; 2] = [12.0, 18.0];
 
 /// Lowest shape-prior score ([`ShellMeasures::score`]) accepted as an LV.
-pub const MIN_SCORE: f64 = -6.0;
+pub const MIN_SCORE: f64 = -4.0;
 
 /// Smallest share of the study's (smoothed) maximum an LV's own peak may have: the
 /// myocardium is among the hottest structures, extracardiac foci reach 2–3× it.
@@ -124,13 +127,13 @@ impl ShellMeasures {
     /// 8–15 mm FWHM and cut at 40–65 % of their peak.
     pub fn score(&self) -> f64 {
         let hollowness = self.cavity_ml / (self.cavity_ml + self.wall_ml);
-        band(self.wall_ml, 25.0, 350.0, 25.0)
-            + band(self.length_mm, 40.0, 140.0, 15.0)
-            + band(self.radius_mm, 14.0, 45.0, 5.0)
+        band(self.wall_ml, 25.0, 350.0, 15.0)
+            + band(self.length_mm, 40.0, 140.0, 10.0)
+            + band(self.radius_mm, 14.0, 45.0, 4.0)
             + band(self.thickness_mm, 5.0, 30.0, 5.0)
             + band(hollowness, 0.1, 0.9, 0.05)
             + band(self.cavity_contrast, 0.0, 0.8, 0.05)
-            + band(self.relative_level, 0.4, 0.7, 0.15)
+            + band(self.relative_level, 0.4, 0.7, 0.08)
             // a gentle pull towards the usual half-peak wall breaks ties between levels
             - 0.3 * ((self.relative_level - 0.55) / 0.15).powi(2)
             + if self.closed_apex { 0.0 } else { -1.5 }
@@ -770,25 +773,27 @@ fn measure(work: &Volume<f32>, region: &[usize], level: f32, threshold: f32) -> 
 /// offsets are `vol`'s.
 fn candidates(vol: &Volume<f32>, threshold: f32, peak: f32) -> Vec<(ShellMeasures, Vec<usize>)> {
     let dims = vol.geometry.dims;
-    let radius = (THIN_RADIUS_MM / WORK_SPACING_MM) as f32;
     let above: Vec<bool> = vol.data.iter().map(|&v| v >= threshold).collect();
-    let thin = thin_part(&above, dims, radius);
-    let (id, sizes) = label_face_components(&thin, dims);
-    let mut members: Vec<Vec<usize>> = vec![Vec::new(); sizes.len()];
-    for (v, &c) in id.iter().enumerate() {
-        if c != 0 {
-            members[c as usize].push(v);
+    let mut regions = Vec::new();
+    for radius_mm in THIN_RADII_MM {
+        let thin = thin_part(&above, dims, (radius_mm / WORK_SPACING_MM) as f32);
+        let (id, sizes) = label_face_components(&thin, dims);
+        let mut members: Vec<Vec<usize>> = vec![Vec::new(); sizes.len()];
+        for (v, &c) in id.iter().enumerate() {
+            if c != 0 {
+                members[c as usize].push(v);
+            }
         }
+        regions.extend(members.into_iter().skip(1));
     }
-    members
+    regions
         .into_iter()
-        .skip(1)
         .filter_map(|region| {
             let m = measure(vol, &region, threshold / peak, threshold)?;
             if std::env::var_os("LV_DEBUG").is_some() {
                 eprintln!(
-                    "level {:.2} score {:.2} wall {:.0} cav {:.0} len {:.0} r {:.0} thick {:.1} rel {:.2} closed {} low {} dir {:.2?} pt {:.1?}",
-                    m.level, m.score(), m.wall_ml, m.cavity_ml, m.length_mm, m.radius_mm, m.thickness_mm,
+                    "level {:.2} score {:.2} wall {:.0} cav {:.0} contrast {:.2} pf {:.2} len {:.0} r {:.0} thick {:.1} rel {:.2} closed {} low {} dir {:.2?} pt {:.1?}",
+                    m.level, m.score(), m.wall_ml, m.cavity_ml, m.cavity_contrast, m.peak_fraction, m.length_mm, m.radius_mm, m.thickness_mm,
                     m.relative_level, m.closed_apex, m.apex_at_low_t, m.axis.direction.as_ref(), m.axis.point
                 );
             }
@@ -823,6 +828,9 @@ fn crop(work: &Volume<f32>, lo: [usize; 3], hi: [usize; 3]) -> (Volume<f32>, imp
     };
     (Volume { geometry, data }, to_work)
 }
+
+/// Cosine of the largest angle between axes averaged into the LV's (20°).
+const AGREEING_AXES_COS: f64 = 0.94;
 
 /// Candidates whose cavities lie within this distance (mm) are the same region.
 const CLUSTER_MM: f64 = 20.0;
@@ -979,12 +987,17 @@ pub fn locate_lv(spect: &Volume<f32>) -> Result<LocatedLv, NotLocated> {
         .max_by(|a, b| a.1.total_cmp(&b.1))
         .expect("the top candidate is accepted");
     let (measures, region) = accepted[members[0]].clone();
-    // the members' axes, weighted by e^score and turned to agree with the best
+    // the members' axes that agree with the best (within 20°), weighted by
+    // e^score and turned to point the same way
     let reference = measures.axis.direction;
     let summed = members.iter().fold(Vector3::zeros(), |s, &n| {
         let m = &accepted[n].0;
         let d = m.axis.direction.into_inner();
-        s + d * d.dot(&reference).signum() * m.score().exp()
+        let cos = d.dot(&reference);
+        if cos.abs() < AGREEING_AXES_COS {
+            return s;
+        }
+        s + d * cos.signum() * m.score().exp()
     });
     let mut measures = measures;
     measures.axis.direction = Unit::new_normalize(summed);
