@@ -22,6 +22,11 @@ pub struct HeartShape {
     pub lv_epi_radius_mm: f64,
     /// Epicardial long semi-axis `c` (mm).
     pub lv_epi_half_length_mm: f64,
+    /// Epicardial short semi-axis along heart y (towards the anterior groove)
+    /// when the cross-section is elliptic (clinical family); absent: `a`.
+    /// The septum (at +x) then has curvature radius `b² / a` in short axis.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lv_epi_radius_y_mm: Option<f64>,
     /// Myocardial wall thickness at the equator (mm).
     pub lv_wall_mm: f64,
     /// Wall thickness at the apex (mm).
@@ -175,6 +180,9 @@ pub struct PatientParams {
     pub placement: Placement,
     /// SPECT imaging and truth transform parameters.
     pub spect: SpectParams,
+    /// What only the clinical family draws (absent for the basic family).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clinical: Option<super::clinical::ClinicalParams>,
 }
 
 /// Reference heart orientation in LPS: apex left, anterior, inferior.
@@ -190,11 +198,11 @@ pub(crate) fn reference_heart_rotation() -> Matrix3<f64> {
     Matrix3::from_columns(&[x, y, z])
 }
 
-fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
+pub(crate) fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * rng.random::<f64>()
 }
 
-fn unit_vector(rng: &mut ChaCha8Rng) -> Vector3<f64> {
+pub(crate) fn unit_vector(rng: &mut ChaCha8Rng) -> Vector3<f64> {
     // uniform on the sphere: z uniform, azimuth uniform
     let z = uniform(rng, -1.0, 1.0);
     let phi = uniform(rng, 0.0, 2.0 * PI);
@@ -218,6 +226,7 @@ pub(crate) fn draw(
     let shape = HeartShape {
         lv_epi_radius_mm: a,
         lv_epi_half_length_mm: c,
+        lv_epi_radius_y_mm: None,
         lv_wall_mm: wall,
         lv_apex_wall_mm: wall * uniform(rng, 0.65, 0.85),
         base_fraction: uniform(rng, 0.35, 0.55),
@@ -327,6 +336,7 @@ pub(crate) fn draw(
         cta,
         placement,
         spect,
+        clinical: None,
     }
 }
 
