@@ -103,3 +103,39 @@ fn pool_lends_independent_sessions_to_concurrent_workers() {
     assert_eq!(results[0], results[1]);
     assert!(results[0] > 0);
 }
+
+/// Issue 15: clinical-family SPECT (oblique short-axis and transaxial grids, hot
+/// foci, liver) through the real finder and the committed U-Net. Cases 5 and 2
+/// of clinical cohort seed 731 (small preset), a short-axis and a transaxial study.
+#[test]
+fn clinical_family_spect_is_found_and_segmented_through_onnx_runtime() {
+    use cardiofuse::phantom::{cohort_case_seed, generate, Family, PhantomConfig};
+    let Some(lib) = ort_library() else { return };
+    let cfg = config(lib);
+    let runtime = OrtRuntime::load(cfg.ort_dylib_path.as_deref()).unwrap();
+    let mut models = Models::load(&runtime, &cfg).unwrap();
+    for index in [5, 2] {
+        let seed = cohort_case_seed(731, index);
+        let p = generate(&PhantomConfig::family_preset(
+            Family::Clinical,
+            Preset::Small,
+            seed,
+        ))
+        .unwrap();
+        let spect = segment_spect(&p.spect, &mut models, &SegmentOptions::default())
+            .unwrap_or_else(|e| panic!("case {index}: {e}"));
+        let myo = dice(&spect.labels.data, &p.spect_labels.data, SPECT_LV_LABEL).unwrap();
+        assert!(myo > 0.75, "case {index}: SPECT LV myocardium Dice {myo}");
+        let l = &p.truth.landmarks.spect;
+        let truth = (nalgebra::Point3::from(l.base_centre_mm) - nalgebra::Point3::from(l.apex_mm))
+            .normalize();
+        let angle = spect
+            .frame
+            .axis
+            .dot(&truth)
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees();
+        assert!(angle < 10.0, "case {index}: axis off by {angle}°");
+    }
+}

@@ -84,7 +84,8 @@ fn quantile_f32(values: &mut [f32], p: f64) -> f32 {
 /// [`SegmentationError::LvNotFound`] with the reason when no region of the study
 /// looks like an LV myocardium.
 pub fn find_lv_frame(spect: &Volume<f32>) -> Result<LvFrame, SegmentationError> {
-    let located = locate_lv(spect).map_err(|e| SegmentationError::LvNotFound { reason: e.reason })?;
+    let located =
+        locate_lv(spect).map_err(|e| SegmentationError::LvNotFound { reason: e.reason })?;
     let work = &located.work.geometry;
     let [wx, wy, _] = work.dims;
     let to_point = |v: usize| {
@@ -145,14 +146,22 @@ pub fn find_lv_frame(spect: &Volume<f32>) -> Result<LvFrame, SegmentationError> 
         .filter(|x| x.is_finite())
         .collect();
     let peak_counts = quantile_f32(&mut counts, 0.99);
-    if !(peak_counts > 0.0) {
+    // NaN-safe: a NaN peak is no peak
+    if peak_counts.is_nan() || peak_counts <= 0.0 {
         return Err(SegmentationError::LvNotFound {
             reason: "the LV-shaped region holds no counts on the study's own grid".into(),
         });
     }
     let axis = Unit::new_normalize(base - apex);
     let i_axis = g.direction_matrix().column(0).into_owned();
-    Ok(LvFrame::from_axis(mid, axis, i_axis, apex, base, peak_counts))
+    Ok(LvFrame::from_axis(
+        mid,
+        axis,
+        i_axis,
+        apex,
+        base,
+        peak_counts,
+    ))
 }
 
 #[cfg(test)]

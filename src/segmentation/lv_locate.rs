@@ -11,22 +11,28 @@
 //! 2. At each of [`LEVELS`] (fractions of the smoothed maximum, from 8 %, so that a
 //!    focus twice as hot as the myocardium still leaves levels that cut the wall),
 //!    the region above the level loses its thick parts: the morphological opening
-//!    with a ball of [`THIN_RADIUS_MM`] (every place such a ball fits) is removed.
-//!    A blurred myocardial wall is at most ~24 mm across and survives; the liver,
-//!    the stomach or a bowel loop does not, and a wall they touch is cut free.
+//!    with a ball of each of [`THIN_RADII_MM`] (every place such a ball fits) is
+//!    removed. A blurred myocardial wall survives; the liver, the stomach or a
+//!    bowel loop does not, and a wall they touch is cut free of them.
 //! 3. Each remaining face-connected region is a candidate. Its cavity is the set of
 //!    voxels outside it that it encloses along most of 13 lines through them; solid
 //!    regions (hot foci) have none. Its long axis is the line about which the wall
-//!    is most nearly a surface of revolution (concentric circles along the line,
-//!    fitted by pattern search from each principal axis of wall + cavity): a
-//!    missing sector (a perfusion defect, the wall cut free from the liver) moves
-//!    a circle fit far less than it moves a centroid. The apex is the closed end:
-//!    wall near the axis at that end only.
+//!    is most nearly whole rings of a surface of revolution ([`RevolutionFit`]:
+//!    concentric circles along the line, fitted by pattern search from the
+//!    principal axes and 40 directions over the sphere): a missing sector (a
+//!    perfusion defect, the wall cut free from the liver) moves a circle fit far
+//!    less than it moves a centroid.
 //! 4. A shape prior scores every candidate ([`ShellMeasures::score`]): wall volume,
-//!    length, radius, apparent wall thickness, hollowness, a closed apex, and a
-//!    level near half the region's own peak (the usual SPECT wall definition). The
-//!    best candidate of all levels is the LV; none scoring at least
-//!    [`MIN_SCORE`] means no visible LV, with the reason.
+//!    length, radius, apparent wall thickness, hollowness, a cavity well below the
+//!    wall's counts, a closed apex, and a level near half the region's own peak.
+//!    Around the best few, a local pass repeats 2–4 at [`LOCAL_LEVELS`] of the
+//!    candidate's own peak (a blurred LV at 6.4 mm is hollow only within a narrow
+//!    band of levels, which the coarse levels can straddle).
+//! 5. The LV is the place (cavity centre) where the accepted candidates weigh most
+//!    (Σ e^score), its axis the weighted mean of the agreeing candidates' axes, its
+//!    apex the end where the counts along the axis meet a wall ([`apex_side`]).
+//!    No candidate scoring at least [`MIN_SCORE`] means no visible LV, with the
+//!    reason.
 
 use super::morphology::label_face_components;
 use crate::imaging::resample::{resample_affine, Interpolant};
@@ -221,7 +227,7 @@ pub fn gaussian_smooth(data: &mut [f32], dims: [usize; 3], sigma_voxels: [f64; 3
         let n = dims[axis];
         let stride = strides[axis];
         let others: Vec<usize> = (0..data.len())
-            .filter(|&v| (v / stride) % n == 0)
+            .filter(|&v| (v / stride).is_multiple_of(n))
             .collect();
         for start in others {
             line.clear();
@@ -275,9 +281,12 @@ pub fn work_volume(spect: &Volume<f32>) -> Volume<f32> {
     )
 }
 
+/// Neighbour offsets with their chamfer weights.
+type Weighted = Vec<([i64; 3], f32)>;
+
 /// Offsets of the 26 neighbours with their chamfer weights, split into the 13
 /// that precede a voxel in storage order and the 13 that follow it.
-fn chamfer_neighbours() -> (Vec<([i64; 3], f32)>, Vec<([i64; 3], f32)>) {
+fn chamfer_neighbours() -> (Weighted, Weighted) {
     let (mut before, mut after) = (Vec::new(), Vec::new());
     for dk in -1i64..=1 {
         for dj in -1i64..=1 {
@@ -308,9 +317,15 @@ fn chamfer_distance(seed: &[bool], dims: [usize; 3]) -> Vec<f32> {
         .map(|&s| if s { 0.0 } else { f32::INFINITY })
         .collect();
     let (before, after) = chamfer_neighbours();
-    let pass = |d: &mut Vec<f32>, offsets: &[([i64; 3], f32)], order: &mut dyn Iterator<Item = usize>| {
+    let pass = |d: &mut Vec<f32>,
+                offsets: &[([i64; 3], f32)],
+                order: &mut dyn Iterator<Item = usize>| {
         for v in order {
-            let (i, j, k) = ((v % nx) as i64, ((v / nx) % ny) as i64, (v / (nx * ny)) as i64);
+            let (i, j, k) = (
+                (v % nx) as i64,
+                ((v / nx) % ny) as i64,
+                (v / (nx * ny)) as i64,
+            );
             let mut best = d[v];
             for (o, w) in offsets {
                 let (a, b, c) = (i + o[0], j + o[1], k + o[2]);
@@ -393,7 +408,11 @@ fn enclosed(wall: &[bool], dims: [usize; 3]) -> Vec<bool> {
             if wall[v] {
                 return false;
             }
-            let (i, j, k) = ((v % nx) as i64, ((v / nx) % ny) as i64, (v / (nx * ny)) as i64);
+            let (i, j, k) = (
+                (v % nx) as i64,
+                ((v / nx) % ny) as i64,
+                (v / (nx * ny)) as i64,
+            );
             let mut count = 0;
             for (n, d) in lines.iter().enumerate() {
                 if hits(i, j, k, *d) && hits(i, j, k, [-d[0], -d[1], -d[2]]) {
@@ -686,7 +705,12 @@ fn best_axis(wall: &[Point3<f64>], filled: &[Point3<f64>]) -> (AxisLine, Revolut
 }
 
 /// Measures one candidate region (work-grid offsets).
-fn measure(work: &Volume<f32>, region: &[usize], level: f32, threshold: f32) -> Option<ShellMeasures> {
+fn measure(
+    work: &Volume<f32>,
+    region: &[usize],
+    level: f32,
+    threshold: f32,
+) -> Option<ShellMeasures> {
     let peak = threshold / level;
     let g = &work.geometry;
     let [nx, ny, _] = g.dims;
@@ -706,18 +730,22 @@ fn measure(work: &Volume<f32>, region: &[usize], level: f32, threshold: f32) -> 
         }
     }
     if (0..3).any(|a| (hi[a] - lo[a]) as f64 * WORK_SPACING_MM > MAX_REGION_EXTENT_MM) {
-        if std::env::var_os("LV_DEBUG").is_some() { eprintln!("level {level:.2}: {wall_ml:.0} ml too extended"); }
         return None;
     }
     let dims: [usize; 3] = std::array::from_fn(|a| hi[a] - lo[a] + 1);
-    let local = |c: [usize; 3]| (c[0] - lo[0]) + dims[0] * ((c[1] - lo[1]) + dims[1] * (c[2] - lo[2]));
+    let local =
+        |c: [usize; 3]| (c[0] - lo[0]) + dims[0] * ((c[1] - lo[1]) + dims[1] * (c[2] - lo[2]));
     let mut mask = vec![false; dims.iter().product()];
     for &v in region {
         mask[local(ijk(v))] = true;
     }
     let cavity = enclosed(&mask, dims);
     let point = |l: usize| {
-        let c = [l % dims[0], (l / dims[0]) % dims[1], l / (dims[0] * dims[1])];
+        let c = [
+            l % dims[0],
+            (l / dims[0]) % dims[1],
+            l / (dims[0] * dims[1]),
+        ];
         g.index_to_point(&Point3::new(
             (c[0] + lo[0]) as f64,
             (c[1] + lo[1]) as f64,
@@ -728,13 +756,19 @@ fn measure(work: &Volume<f32>, region: &[usize], level: f32, threshold: f32) -> 
     let hollow: Vec<Point3<f64>> = (0..mask.len()).filter(|&l| cavity[l]).map(point).collect();
     let cavity_ml = hollow.len() as f64 * voxel_ml;
     let to_vol = |l: usize| {
-        let c = [l % dims[0], (l / dims[0]) % dims[1], l / (dims[0] * dims[1])];
+        let c = [
+            l % dims[0],
+            (l / dims[0]) % dims[1],
+            l / (dims[0] * dims[1]),
+        ];
         g.offset(c[0] + lo[0], c[1] + lo[1], c[2] + lo[2])
     };
     let mean_of = |pick: &dyn Fn(usize) -> bool| {
         let (sum, n) = (0..mask.len())
             .filter(|&l| pick(l))
-            .fold((0.0, 0usize), |(s, n), l| (s + work.data[to_vol(l)] as f64, n + 1));
+            .fold((0.0, 0usize), |(s, n), l| {
+                (s + work.data[to_vol(l)] as f64, n + 1)
+            });
         sum / n.max(1) as f64
     };
     let cavity_contrast = mean_of(&|l| cavity[l]) / mean_of(&|l| mask[l]).max(f64::MIN_POSITIVE);
@@ -743,7 +777,6 @@ fn measure(work: &Volume<f32>, region: &[usize], level: f32, threshold: f32) -> 
     );
     // solid regions (hot foci, organ rims) have no cavity to measure a cup around
     if cavity_ml < 0.02 * wall_ml || hollow.len() < 4 {
-        if std::env::var_os("LV_DEBUG").is_some() && wall_ml > 20.0 { let c = wall.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / wall.len() as f64; eprintln!("level {level:.2}: {wall_ml:.0} ml solid at {c:.0?}"); }
         return None;
     }
     let filled: Vec<Point3<f64>> = wall.iter().chain(&hollow).copied().collect();
@@ -771,7 +804,11 @@ fn measure(work: &Volume<f32>, region: &[usize], level: f32, threshold: f32) -> 
 
 /// Regions of `vol` above `threshold` after [`thin_part`], measured; region
 /// offsets are `vol`'s.
-fn candidates(vol: &Volume<f32>, threshold: f32, peak: f32) -> Vec<(ShellMeasures, Vec<usize>)> {
+/// Measured candidates, and the unmeasured heart-sized regions (solid at this
+/// level: a small, blurred LV may be hollow only between the coarse levels).
+type Found = (Vec<(ShellMeasures, Vec<usize>)>, Vec<Vec<usize>>);
+
+fn candidates(vol: &Volume<f32>, threshold: f32, peak: f32) -> Found {
     let dims = vol.geometry.dims;
     let above: Vec<bool> = vol.data.iter().map(|&v| v >= threshold).collect();
     let mut regions = Vec::new();
@@ -786,25 +823,36 @@ fn candidates(vol: &Volume<f32>, threshold: f32, peak: f32) -> Vec<(ShellMeasure
         }
         regions.extend(members.into_iter().skip(1));
     }
-    regions
-        .into_iter()
-        .filter_map(|region| {
-            let m = measure(vol, &region, threshold / peak, threshold)?;
-            if std::env::var_os("LV_DEBUG").is_some() {
-                eprintln!(
-                    "level {:.2} score {:.2} wall {:.0} cav {:.0} contrast {:.2} pf {:.2} len {:.0} r {:.0} thick {:.1} rel {:.2} closed {} low {} dir {:.2?} pt {:.1?}",
-                    m.level, m.score(), m.wall_ml, m.cavity_ml, m.cavity_contrast, m.peak_fraction, m.length_mm, m.radius_mm, m.thickness_mm,
-                    m.relative_level, m.closed_apex, m.apex_at_low_t, m.axis.direction.as_ref(), m.axis.point
-                );
+    let voxel_ml = WORK_SPACING_MM.powi(3) / 1000.0;
+    let mut measured = Vec::new();
+    let mut solid = Vec::new();
+    for region in regions {
+        match measure(vol, &region, threshold / peak, threshold) {
+            Some(m) => measured.push((m, region)),
+            None => {
+                let ml = region.len() as f64 * voxel_ml;
+                if (SOLID_SEED_ML.0..=SOLID_SEED_ML.1).contains(&ml) {
+                    solid.push(region);
+                }
             }
-            Some((m, region))
-        })
-        .collect()
+        }
+    }
+    (measured, solid)
 }
+
+/// Volumes (ml) of solid regions that seed the local pass too.
+const SOLID_SEED_ML: (f64, f64) = (20.0, 400.0);
+
+/// Solid seeds of the local pass, hottest first.
+const SOLID_SEEDS: usize = 3;
 
 /// The part of `work` in the index box `lo..=hi`, and the map from its offsets to
 /// `work`'s.
-fn crop(work: &Volume<f32>, lo: [usize; 3], hi: [usize; 3]) -> (Volume<f32>, impl Fn(usize) -> usize) {
+fn crop(
+    work: &Volume<f32>,
+    lo: [usize; 3],
+    hi: [usize; 3],
+) -> (Volume<f32>, impl Fn(usize) -> usize) {
     let g = &work.geometry;
     let dims: [usize; 3] = std::array::from_fn(|a| hi[a] - lo[a] + 1);
     let origin = g.index_to_point(&Point3::new(lo[0] as f64, lo[1] as f64, lo[2] as f64));
@@ -823,7 +871,11 @@ fn crop(work: &Volume<f32>, lo: [usize; 3], hi: [usize; 3]) -> (Volume<f32>, imp
     }
     let [gx, gy, _] = g.dims;
     let to_work = move |v: usize| {
-        let (i, j, k) = (v % dims[0], (v / dims[0]) % dims[1], v / (dims[0] * dims[1]));
+        let (i, j, k) = (
+            v % dims[0],
+            (v / dims[0]) % dims[1],
+            v / (dims[0] * dims[1]),
+        );
         (lo[0] + i) + gx * ((lo[1] + j) + gy * (lo[2] + k))
     };
     (Volume { geometry, data }, to_work)
@@ -873,7 +925,7 @@ fn apex_side(work: &Volume<f32>, cavity: &Point3<f64>, axis: &Unit<Vector3<f64>>
 
 /// Levels (fractions of a candidate's own peak) of the second, local pass: the
 /// coarse levels may straddle the narrow band in which a blurred LV is hollow.
-const LOCAL_LEVELS: [f32; 10] = [0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85];
+pub const LOCAL_LEVELS: [f32; 11] = [0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9];
 
 /// Coarse candidates refined by the local pass.
 const LOCAL_CANDIDATES: usize = 3;
@@ -888,39 +940,60 @@ const LOCAL_MARGIN_MM: f64 = 40.0;
 pub fn locate_lv(spect: &Volume<f32>) -> Result<LocatedLv, NotLocated> {
     let work = work_volume(spect);
     let peak = work.data.iter().copied().fold(0.0f32, f32::max);
-    if !(peak > 0.0) {
+    if peak.is_nan() || peak <= 0.0 {
         return Err(NotLocated {
             reason: "the study has no counts".into(),
         });
     }
-    let mut all: Vec<(ShellMeasures, Vec<usize>)> = LEVELS
-        .iter()
-        .flat_map(|&level| candidates(&work, level * peak, peak))
-        .collect();
+    let mut all: Vec<(ShellMeasures, Vec<usize>)> = Vec::new();
+    let mut solids: Vec<(f32, Vec<usize>)> = Vec::new();
+    for &level in &LEVELS {
+        let (measured, solid) = candidates(&work, level * peak, peak);
+        all.extend(measured);
+        solids.extend(solid.into_iter().filter_map(|r| {
+            let own = r.iter().map(|&v| work.data[v]).fold(0.0f32, f32::max);
+            (own as f64 >= MIN_PEAK_FRACTION * peak as f64).then_some((own, r))
+        }));
+    }
     all.sort_by(|a, b| b.0.score().total_cmp(&a.0.score()));
+    solids.sort_by(|a, b| b.0.total_cmp(&a.0));
     // the local pass around the best few distinct coarse candidates
     let g = &work.geometry;
     let [nx, ny, _] = g.dims;
     let centroid = |region: &[usize]| {
         let sum = region.iter().fold(Vector3::zeros(), |s, &v| {
-            s + Vector3::new((v % nx) as f64, ((v / nx) % ny) as f64, (v / (nx * ny)) as f64)
+            s + Vector3::new(
+                (v % nx) as f64,
+                ((v / nx) % ny) as f64,
+                (v / (nx * ny)) as f64,
+            )
         });
         sum / region.len() as f64 * WORK_SPACING_MM
     };
-    let mut seeds: Vec<(Vector3<f64>, usize)> = Vec::new();
-    for (n, (_, region)) in all.iter().enumerate() {
+    let mut seeds: Vec<(Vector3<f64>, &[usize])> = Vec::new();
+    for (_, region) in all.iter() {
         let c = centroid(region);
         if seeds.iter().all(|(d, _)| (d - c).norm() > 25.0) {
-            seeds.push((c, n));
+            seeds.push((c, region));
         }
         if seeds.len() == LOCAL_CANDIDATES {
             break;
         }
     }
+    let mut taken = 0;
+    for (_, region) in solids.iter() {
+        let c = centroid(region);
+        if seeds.iter().all(|(d, _)| (d - c).norm() > 25.0) {
+            seeds.push((c, region));
+            taken += 1;
+        }
+        if taken == SOLID_SEEDS {
+            break;
+        }
+    }
     let margin = (LOCAL_MARGIN_MM / WORK_SPACING_MM).ceil() as usize;
     let mut local = Vec::new();
-    for &(_, n) in &seeds {
-        let region = &all[n].1;
+    for &(_, region) in &seeds {
         let mut lo = [usize::MAX; 3];
         let mut hi = [0usize; 3];
         for &v in region {
@@ -933,7 +1006,7 @@ pub fn locate_lv(spect: &Volume<f32>) -> Result<LocatedLv, NotLocated> {
         let own = region.iter().map(|&v| work.data[v]).fold(0.0f32, f32::max);
         let (sub, to_work) = crop(&work, lo, hi);
         for &fraction in &LOCAL_LEVELS {
-            for (m, r) in candidates(&sub, fraction * own, peak) {
+            for (m, r) in candidates(&sub, fraction * own, peak).0 {
                 local.push((m, r.into_iter().map(&to_work).collect::<Vec<usize>>()));
             }
         }
@@ -1012,7 +1085,11 @@ pub fn locate_lv(spect: &Volume<f32>) -> Result<LocatedLv, NotLocated> {
         .copied()
         .filter(|&v| work.data[v] as f64 >= 0.5 * own_peak)
         .collect();
-    let wall = if wall.len() >= 20 { wall } else { region.clone() };
+    let wall = if wall.len() >= 20 {
+        wall
+    } else {
+        region.clone()
+    };
     Ok(LocatedLv {
         work,
         wall,
