@@ -5,7 +5,8 @@
 //! - [`card`]: model cards (sha256-pinned model files, input contract).
 //! - [`cta`]: slice-wise CTA inference ([`slices`] maps slices ↔ network pixels,
 //!   [`locate`] finds the heart in the field of view first).
-//! - [`spect`]: SPECT LV frame ([`lv_frame`]), long-axis polar images ([`polar`]).
+//! - [`spect`]: SPECT LV frame ([`lv_frame`], found by [`lv_locate`] in any grid
+//!   orientation), long-axis polar images ([`polar`]).
 //! - [`morphology`]: largest component, hole filling; [`surface`]: point clouds.
 //! - [`evaluate`]: Dice and surface distance against the phantom's truth.
 //! - [`cli`]: `cardiofuse eval segmentation`, `cardiofuse segmentation dataset`.
@@ -18,6 +19,7 @@ pub mod dataset;
 pub mod evaluate;
 pub mod locate;
 pub mod lv_frame;
+pub mod lv_locate;
 pub mod morphology;
 pub mod polar;
 pub mod runtime;
@@ -60,6 +62,14 @@ pub enum SegmentationError {
     NotFound {
         /// What is missing.
         structure: String,
+    },
+    /// No region of the SPECT study looks like an LV myocardium (a hollow, closed-apex
+    /// cup of LV size) at any uptake level: the study shows no LV (wrong study, an
+    /// empty field of view, a failed acquisition). Check the upload.
+    #[error("LV finding: no LV myocardium in the SPECT study: {reason}")]
+    LvNotFound {
+        /// What the finder saw instead.
+        reason: String,
     },
     /// The job was cancelled.
     #[error("segmentation was cancelled")]
