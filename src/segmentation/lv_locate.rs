@@ -66,6 +66,11 @@ pub const MIN_SCORE: f64 = -4.0;
 /// myocardium is among the hottest structures, extracardiac foci reach 2–3× it.
 pub const MIN_PEAK_FRACTION: f64 = 0.25;
 
+/// Largest field of view (mm, along any grid axis) searched: SPECT detectors
+/// are at most about 600 mm wide; more means a wrong spacing, and the 4 mm work
+/// grid of such a study would not fit in memory.
+pub const MAX_FIELD_OF_VIEW_MM: f64 = 1000.0;
+
 /// Smallest region (ml) measured at all: below it, count-noise speckle.
 const MIN_REGION_ML: f64 = 8.0;
 
@@ -938,6 +943,17 @@ const LOCAL_MARGIN_MM: f64 = 40.0;
 /// # Errors
 /// [`NotLocated`] with the reason when no region is LV-like at any level.
 pub fn locate_lv(spect: &Volume<f32>) -> Result<LocatedLv, NotLocated> {
+    // the work grid spans the whole field of view at 4 mm: bound it before
+    // allocating (a 64³ study declaring 50 mm voxels would ask for 5·10⁸)
+    let g = &spect.geometry;
+    if let Some(axis) = (0..3).find(|&a| g.dims[a] as f64 * g.spacing[a] > MAX_FIELD_OF_VIEW_MM) {
+        return Err(NotLocated {
+            reason: format!(
+                "the field of view is {:.0} mm along grid axis {axis}, more than the {MAX_FIELD_OF_VIEW_MM:.0} mm a SPECT study covers (check the voxel spacing)",
+                g.dims[axis] as f64 * g.spacing[axis]
+            ),
+        });
+    }
     let work = work_volume(spect);
     let peak = work.data.iter().copied().fold(0.0f32, f32::max);
     if peak.is_nan() || peak <= 0.0 {

@@ -428,3 +428,27 @@ fn study_without_an_lv_is_a_clear_error() {
         }
     }
 }
+
+/// Hostile input (issue 15 review): a 64³ study declaring 50 mm voxels (3.2 m
+/// field of view) would have made the 4 mm work grid 5·10⁸ voxels; it is now a
+/// clear error before anything is allocated.
+#[test]
+fn study_whose_spacing_makes_a_metres_wide_field_is_refused_before_allocating() {
+    let geometry = Geometry {
+        dims: [64, 64, 64],
+        spacing: [50.0, 50.0, 50.0],
+        origin: [0.0; 3],
+        direction: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    };
+    let spect = Volume {
+        data: vec![1.0f32; 64 * 64 * 64],
+        geometry,
+    };
+    match find_lv_frame(&spect) {
+        Err(e @ SegmentationError::LvNotFound { .. }) => {
+            let text = e.to_string();
+            assert!(text.contains("field of view is 3200 mm"), "{text}");
+        }
+        other => panic!("expected LvNotFound, got {other:?}"),
+    }
+}
