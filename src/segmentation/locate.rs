@@ -41,6 +41,11 @@ use crate::imaging::Geometry;
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
+/// Largest field of view (mm, along any grid axis) the localiser searches: a CT
+/// study is at most about 500 mm wide; more means a wrong spacing, and the
+/// windows covering such a field would run for hours.
+pub const MAX_FIELD_OF_VIEW_MM: f64 = 1000.0;
+
 /// Label of the LV class in the network's output (index = label value).
 const LV: u8 = 1;
 
@@ -156,6 +161,18 @@ pub fn locate_heart(
     inputs: &Inputs<'_>,
     network: &mut Network<'_>,
 ) -> Result<HeartLocation, SegmentationError> {
+    // the coarse pass covers the whole field with windows: bound the field
+    // first (a 512² grid declaring 50 mm pixels would ask for 16 M windows)
+    if let Some(axis) =
+        (0..3).find(|&a| geometry.dims[a] as f64 * geometry.spacing[a] > MAX_FIELD_OF_VIEW_MM)
+    {
+        return Err(SegmentationError::NotFound {
+            structure: format!(
+                "heart (the field of view is {:.0} mm along grid axis {axis}, more than the {MAX_FIELD_OF_VIEW_MM:.0} mm a CT study covers: check the voxel spacing)",
+                geometry.dims[axis] as f64 * geometry.spacing[axis]
+            ),
+        });
+    }
     let sp = geometry.spacing;
     let (sp_s, sp_u, sp_v) = (
         sp[slicing.slice_axis],
@@ -496,6 +513,29 @@ mod tests {
                 "{}",
                 loc.coarse_lv_ml
             );
+        }
+    }
+
+    /// Hostile input: 16 × 16 × 8 voxels declaring 100 mm pixels (a 1.6 m field)
+    /// would have been covered by hundreds of windows per slice; refused first.
+    #[test]
+    fn a_field_wider_than_a_ct_can_be_is_refused_before_the_coarse_pass() {
+        let g = Geometry::new(
+            [16, 16, 8],
+            [100.0, 100.0, 2.0],
+            [0.0; 3],
+            nalgebra::Matrix3::identity(),
+        )
+        .unwrap();
+        let data = vec![-1000.0f32; g.voxel_count()];
+        match locate(&g, &data) {
+            Err(SegmentationError::NotFound { structure }) => {
+                assert!(
+                    structure.contains("field of view is 1600 mm"),
+                    "{structure}"
+                );
+            }
+            other => panic!("{other:?}"),
         }
     }
 
