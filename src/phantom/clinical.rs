@@ -784,6 +784,28 @@ pub(crate) fn draw(
             gap_mm: gap,
         }
     };
+    // a focus away from the wall: drawn at an offset from the LV centre (x and
+    // y ranges, then a depth below it), turned at random, pushed clear of the LV
+    let free_focus = |kind: FocusKind, rng: &mut ChaCha8Rng, ranges: [(f64, f64); 3]| -> Focus {
+        let semi = focus_semi_axes(rng, kind);
+        let [x, y, below] = ranges;
+        let centre = lv_centre
+            + Vector3::new(
+                uniform(rng, x.0, x.1),
+                uniform(rng, y.0, y.1),
+                -uniform(rng, below.0, below.1),
+            );
+        let focus = Focus {
+            kind,
+            centre_cta_mm: triple(&centre),
+            semi_axes_mm: semi,
+            axes: rows(&random_rotation(rng)),
+            peak_ratio: uniform(rng, 0.3, 2.0),
+            touches_inferior_wall: false,
+            gap_mm: 0.0,
+        };
+        push_clear(focus, &lv, centre - lv_centre)
+    };
     let [ba, bb] = body_semi_axes_mm;
     if touching == Some(FocusKind::Liver) {
         foci.push(touch_focus(FocusKind::Liver, rng));
@@ -805,48 +827,22 @@ pub(crate) fn draw(
     if touching == Some(FocusKind::Stomach) {
         foci.push(touch_focus(FocusKind::Stomach, rng));
     } else if rng.random::<f64>() < 0.8 {
-        let semi = focus_semi_axes(rng, FocusKind::Stomach);
-        let centre = lv_centre
-            + Vector3::new(
-                uniform(rng, 40.0, 80.0),
-                uniform(rng, -10.0, 40.0),
-                -uniform(rng, 70.0, 110.0),
-            );
-        let stomach = Focus {
-            kind: FocusKind::Stomach,
-            centre_cta_mm: triple(&centre),
-            semi_axes_mm: semi,
-            axes: rows(&random_rotation(rng)),
-            peak_ratio: uniform(rng, 0.3, 2.0),
-            touches_inferior_wall: false,
-            gap_mm: 0.0,
-        };
-        let away = centre - lv_centre;
-        foci.push(push_clear(stomach, &lv, away));
+        foci.push(free_focus(
+            FocusKind::Stomach,
+            rng,
+            [(40.0, 80.0), (-10.0, 40.0), (70.0, 110.0)],
+        ));
     }
     if touching == Some(FocusKind::Bowel) {
         foci.push(touch_focus(FocusKind::Bowel, rng));
     }
     let loops = (rng.random::<f64>() * 4.0) as usize; // 0..=3
     for _ in 0..loops {
-        let semi = focus_semi_axes(rng, FocusKind::Bowel);
-        let centre = lv_centre
-            + Vector3::new(
-                uniform(rng, -80.0, 80.0),
-                uniform(rng, -50.0, 50.0),
-                -uniform(rng, 100.0, 170.0),
-            );
-        let bowel = Focus {
-            kind: FocusKind::Bowel,
-            centre_cta_mm: triple(&centre),
-            semi_axes_mm: semi,
-            axes: rows(&random_rotation(rng)),
-            peak_ratio: uniform(rng, 0.3, 2.0),
-            touches_inferior_wall: false,
-            gap_mm: 0.0,
-        };
-        let away = centre - lv_centre;
-        foci.push(push_clear(bowel, &lv, away));
+        foci.push(free_focus(
+            FocusKind::Bowel,
+            rng,
+            [(-80.0, 80.0), (-50.0, 50.0), (100.0, 170.0)],
+        ));
     }
 
     // CTA extras from their own stream (so they can be varied alone)
