@@ -26,6 +26,29 @@ fn cardiofuse() -> Command {
     c
 }
 
+/// `cardiofuse phantom cohort` of `count` small basic cases from base seed `seed`, NIfTI.
+fn write_small_cohort(cohort: &std::path::Path, count: u32, seed: u64) {
+    let gen = cardiofuse()
+        .args([
+            "phantom", "cohort", "--preset", "small", "--format", "nifti",
+        ])
+        .args([
+            "--count",
+            &count.to_string(),
+            "--seed",
+            &seed.to_string(),
+            "--out",
+        ])
+        .arg(cohort)
+        .output()
+        .unwrap();
+    assert!(
+        gen.status.success(),
+        "{}",
+        String::from_utf8_lossy(&gen.stderr)
+    );
+}
+
 fn of(rows: &[ResultRow], method: &str, coarse: bool, metric: Metric) -> Vec<f64> {
     let mut v: Vec<f64> = rows
         .iter()
@@ -51,19 +74,7 @@ fn eval_on_three_small_phantoms_writes_results_tables_and_plots_with_finite_metr
     let dir = tempfile::tempdir().unwrap();
     let cohort = dir.path().join("cohort");
     let out = dir.path().join("out");
-    let gen = cardiofuse()
-        .args([
-            "phantom", "cohort", "--count", "3", "--seed", "5", "--preset", "small",
-        ])
-        .args(["--format", "nifti", "--out"])
-        .arg(&cohort)
-        .output()
-        .unwrap();
-    assert!(
-        gen.status.success(),
-        "{}",
-        String::from_utf8_lossy(&gen.stderr)
-    );
+    write_small_cohort(&cohort, 3, 5);
 
     let run = cardiofuse()
         .arg("eval")
@@ -128,19 +139,7 @@ fn eval_on_three_small_phantoms_writes_results_tables_and_plots_with_finite_metr
 fn eval_refuses_a_cohort_holding_the_models_training_patients() {
     let dir = tempfile::tempdir().unwrap();
     let cohort = dir.path().join("cohort");
-    let gen = cardiofuse()
-        .args([
-            "phantom", "cohort", "--count", "1", "--seed", "1", "--preset", "small",
-        ])
-        .args(["--format", "nifti", "--out"])
-        .arg(&cohort)
-        .output()
-        .unwrap();
-    assert!(
-        gen.status.success(),
-        "{}",
-        String::from_utf8_lossy(&gen.stderr)
-    );
+    write_small_cohort(&cohort, 1, 1);
     let run = cardiofuse()
         .arg("eval")
         .arg("--cohort")
