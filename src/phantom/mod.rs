@@ -194,22 +194,24 @@ pub fn draw_params(config: &PhantomConfig) -> params::PatientParams {
     }
 }
 
+/// What a family decides before rendering: the patient, the truth map and
+/// both grids.
+struct Setup {
+    anatomy: Anatomy,
+    /// The SPECT-world displacement of the truth map.
+    field: GaussianRbfField,
+    /// The similarity part of the truth map (SPECT → CTA).
+    similarity: Similarity,
+    /// The whole truth map, SPECT world → CTA world.
+    spect_to_cta: Transform,
+    cta_geometry: Geometry,
+    spect_geometry: Geometry,
+}
+
 /// Anatomy, truth transform and both grids of a clinical-family case: the
 /// grids are placed from the anatomy and (for the SPECT slab) from the exact
 /// inverse truth at the apex and base.
-fn clinical_setup(
-    config: &PhantomConfig,
-) -> Result<
-    (
-        Anatomy,
-        GaussianRbfField,
-        Similarity,
-        Transform,
-        Geometry,
-        Geometry,
-    ),
-    PhantomError,
-> {
+fn clinical_setup(config: &PhantomConfig) -> Result<Setup, PhantomError> {
     let anatomy = Anatomy::new(draw_params(config));
     let c = anatomy.epi_semi_axes()[2];
     let zb = anatomy.z_base();
@@ -229,14 +231,40 @@ fn clinical_setup(
         &inverse(Point3::new(0.0, 0.0, -c))?,
         &inverse(Point3::new(0.0, 0.0, zb))?,
     )?;
-    Ok((
+    Ok(Setup {
         anatomy,
         field,
         similarity,
         spect_to_cta,
         cta_geometry,
         spect_geometry,
-    ))
+    })
+}
+
+/// Anatomy, truth transform and both grids of a basic-family case: fixed grid
+/// centres, the axis-aligned short-axis SPECT grid.
+fn basic_setup(config: &PhantomConfig) -> Result<Setup, PhantomError> {
+    let cta_geometry = grid(&config.cta_grid, CTA_CENTRE_MM)?;
+    let spect_geometry = grid(&config.spect_grid, SPECT_CENTRE_MM)?;
+    let params = params::draw(
+        config.seed,
+        Vector3::from(CTA_CENTRE_MM),
+        Vector3::from(SPECT_CENTRE_MM),
+        config.max_deformation_mm,
+    );
+    let anatomy = Anatomy::new(params);
+    let field = GaussianRbfField::new(anatomy.spect().bumps.clone());
+    let similarity = truth_similarity(&anatomy);
+    let spect_to_cta = Transform::displacement(Arc::new(field.clone()))
+        .then(Transform::linear(similarity.to_matrix()));
+    Ok(Setup {
+        anatomy,
+        field,
+        similarity,
+        spect_to_cta,
+        cta_geometry,
+        spect_geometry,
+    })
 }
 
 /// Generates the study of `config`.
@@ -246,33 +274,17 @@ fn clinical_setup(
 /// a generator defect.
 pub fn generate(config: &PhantomConfig) -> Result<Phantom, PhantomError> {
     config.validate()?;
-    let (anatomy, field, similarity, spect_to_cta, cta_geometry, spect_geometry) =
-        match config.family {
-            Family::Basic => {
-                let cta_geometry = grid(&config.cta_grid, CTA_CENTRE_MM)?;
-                let spect_geometry = grid(&config.spect_grid, SPECT_CENTRE_MM)?;
-                let params = params::draw(
-                    config.seed,
-                    Vector3::from(CTA_CENTRE_MM),
-                    Vector3::from(SPECT_CENTRE_MM),
-                    config.max_deformation_mm,
-                );
-                let anatomy = Anatomy::new(params);
-                let field = GaussianRbfField::new(anatomy.spect().bumps.clone());
-                let similarity = truth_similarity(&anatomy);
-                let spect_to_cta = Transform::displacement(Arc::new(field.clone()))
-                    .then(Transform::linear(similarity.to_matrix()));
-                (
-                    anatomy,
-                    field,
-                    similarity,
-                    spect_to_cta,
-                    cta_geometry,
-                    spect_geometry,
-                )
-            }
-            Family::Clinical => clinical_setup(config)?,
-        };
+    let Setup {
+        anatomy,
+        field,
+        similarity,
+        spect_to_cta,
+        cta_geometry,
+        spect_geometry,
+    } = match config.family {
+        Family::Basic => basic_setup(config)?,
+        Family::Clinical => clinical_setup(config)?,
+    };
 
     let mut clock = std::time::Instant::now();
     let mut timings = Vec::new();
