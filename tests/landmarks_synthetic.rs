@@ -432,3 +432,126 @@ fn anatomy_cue_finds_a_flat_septum_and_reports_no_contrast_on_a_round_lv() {
     println!("round LV coverage range {lo}..{hi}");
     assert!((hi as f64 / lo as f64) < (fhi as f64 / flo as f64));
 }
+
+/// A SPECT image (SPECT world, 3 mm) of the heart `h` posed by
+/// `local_to_spect`: LV wall uptake 1 (8 mm thick), no RV uptake, and a hot
+/// extracardiac focus (2× the wall, liver or bowel) 12 mm outside the
+/// lateral wall (local −x) at mid level — what the RV-uptake cue takes for
+/// the RV.
+fn spect_image_with_a_lateral_hot_focus(
+    h: &Heart,
+    local_to_spect: &Similarity,
+) -> cardiofuse::imaging::Volume<f32> {
+    use cardiofuse::imaging::{Geometry, Volume};
+    let centre = local_to_spect.apply(&Point3::new(0.0, 0.0, -10.0));
+    let n = 64usize;
+    let spacing = 3.0;
+    let half = (n as f64 - 1.0) * spacing / 2.0;
+    let origin = [centre.x - half, centre.y - half, centre.z - half];
+    let geometry = Geometry::axis_aligned([n, n, n], [spacing; 3], origin).unwrap();
+    let to_local = local_to_spect.inverse();
+    let focus = Point3::new(-(h.b + 12.0), 0.0, -5.0);
+    let mut data = vec![0.05f32; geometry.voxel_count()];
+    for k in 0..n {
+        for j in 0..n {
+            for i in 0..n {
+                let x = geometry.index_to_point(&Point3::new(i as f64, j as f64, k as f64));
+                let p = to_local.apply(&x);
+                let r = (p.x * p.x + p.y * p.y).sqrt();
+                let outer = h.lv_radius(p.z, p.y.atan2(p.x));
+                let v = if (p - focus).norm() < 10.0 {
+                    2.0
+                } else if p.z >= -h.a && p.z <= h.base_z() && r <= outer && r >= outer - 8.0 {
+                    1.0
+                } else {
+                    0.05
+                };
+                data[geometry.offset(i, j, k)] = v;
+            }
+        }
+    }
+    Volume::new(geometry, data).unwrap()
+}
+
+/// The CTA's LV frame of the same heart seen from a patient repositioned by
+/// `off_deg` about an axis ⟂ both the long axis and the septum (a tilt of the
+/// long axis), in SPECT world.
+fn cta_frame_tilted(local_to_spect: &Similarity, off_deg: f64) -> spect::CtaFrame {
+    let tilt = Rotation3::from_axis_angle(&Vector3::y_axis(), off_deg.to_radians());
+    let r = local_to_spect.rotation;
+    spect::CtaFrame {
+        apex_direction: r * (tilt * -Vector3::z()),
+        septal_normal: r * (tilt * Vector3::x()),
+    }
+}
+
+fn septum_error_deg(local_to_spect: &Similarity, found: &spect::SpectLandmarks) -> f64 {
+    let n = local_to_spect.inverse().rotation * found.septum.septal_normal;
+    let n = Vector3::new(n.x, n.y, 0.0).normalize();
+    n.dot(&Vector3::x()).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// Regression (clinical tuning cohort 4300, 20 of 24 septa wrong by > 30°):
+/// hot liver or bowel beside the LV wins the RV-uptake cue; the patient frame
+/// does not read counts.
+#[test]
+fn hot_focus_beside_the_lateral_wall_fools_the_rv_uptake_cue_but_not_the_patient_frame() {
+    let mut rng = ChaCha8Rng::seed_from_u64(44);
+    let t = random_similarity(&mut rng, 70.0);
+    let h = STANDARD;
+    let cloud = spect_cloud(&h, &t, 5);
+    let image = spect_image_with_a_lateral_hot_focus(&h, &t);
+    let mut params = hinted_params(&t, 5.0);
+    params.septum = spect::SeptumCue::RvUptake {
+        params: Default::default(),
+    };
+    let rv = spect::detect_with_image(&cloud, &image, &params).unwrap();
+    let rv_err = septum_error_deg(&t, &rv);
+    params.septum = spect::SeptumCue::patient_frame();
+    let context = spect::SpectContext {
+        image: Some(&image),
+        cta: Some(cta_frame_tilted(&t, 8.0)),
+        lv_axis: None,
+    };
+    let pf = spect::detect_in_context(&cloud, &context, &params).unwrap();
+    let pf_err = septum_error_deg(&t, &pf);
+    println!("septum error: rv_uptake {rv_err:.1}°, patient_frame {pf_err:.1}°");
+    assert!(
+        rv_err > 120.0,
+        "the focus should win the RV-uptake cue: {rv_err}"
+    );
+    assert_eq!(pf.septum.cue, "patient_frame");
+    assert!(pf_err < 15.0, "{pf_err}");
+    let agreement = pf.septum.axis_disagreement_deg.unwrap();
+    assert!(agreement < 15.0, "{agreement}");
+    assert!(pf.septum.fallback_reason.is_none());
+}
+
+#[test]
+fn patient_frame_cue_falls_back_to_rv_uptake_when_the_lv_axes_disagree() {
+    let mut rng = ChaCha8Rng::seed_from_u64(45);
+    let t = random_similarity(&mut rng, 70.0);
+    let h = STANDARD;
+    let cloud = spect_cloud(&h, &t, 6);
+    let image = spect_image_with_a_lateral_hot_focus(&h, &t);
+    let params = spect::SpectParams {
+        septum: spect::SeptumCue::patient_frame(),
+        ..hinted_params(&t, 5.0)
+    };
+    // a SPECT header that is not the CTA's patient frame: axes 45° apart
+    let context = spect::SpectContext {
+        image: Some(&image),
+        cta: Some(cta_frame_tilted(&t, 45.0)),
+        lv_axis: None,
+    };
+    let found = spect::detect_in_context(&cloud, &context, &params).unwrap();
+    assert_eq!(found.septum.cue, "rv_uptake");
+    let angle = found.septum.axis_disagreement_deg.unwrap();
+    assert!((35.0..55.0).contains(&angle), "{angle}");
+    assert!(found.septum.uptake_contrast.is_some());
+    let reason = found.septum.fallback_reason.unwrap();
+    assert!(reason.contains("not the CTA's patient frame"), "{reason}");
+    // without the CTA frame the cue cannot run at all
+    let err = spect::detect_with_image(&cloud, &image, &params).unwrap_err();
+    assert!(err.to_string().contains("patient_frame"), "{err}");
+}

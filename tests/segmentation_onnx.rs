@@ -5,7 +5,7 @@
 mod segmentation_support;
 
 use cardiofuse::imaging::{Geometry, Volume};
-use cardiofuse::phantom::{self, cohort_case_seed, PhantomConfig, Preset};
+use cardiofuse::phantom::{self, cohort_case_seed, Family, PhantomConfig, Preset};
 use cardiofuse::segmentation::card::{sha256_hex, CardError};
 use cardiofuse::segmentation::dataset::LabelledCase;
 use cardiofuse::segmentation::evaluate::dice;
@@ -32,7 +32,7 @@ fn committed_models_segment_an_unseen_small_phantom_through_onnx_runtime() {
     let cfg = config(lib);
     let runtime = OrtRuntime::load(cfg.ort_dylib_path.as_deref()).unwrap();
     let mut models = Models::load(&runtime, &cfg).unwrap();
-    let case = LabelledCase::generate(Preset::Small, 3, 0).unwrap();
+    let case = LabelledCase::generate(Family::Basic, Preset::Small, 3, 0).unwrap();
     let options = SegmentOptions::default();
 
     let cta = segment_cta(&case.cta, &mut models, &options).unwrap();
@@ -82,7 +82,7 @@ fn pool_lends_independent_sessions_to_concurrent_workers() {
     let pool = ModelPool::load(&runtime, &cfg).unwrap();
     let names: Vec<String> = pool.versions().iter().map(|v| v.name.clone()).collect();
     assert_eq!(names, ["cta-lv-rv-unet", "spect-polar-lv-unet"]);
-    let case = LabelledCase::generate(Preset::Small, 3, 1).unwrap();
+    let case = LabelledCase::generate(Family::Basic, Preset::Small, 3, 1).unwrap();
     let results: Vec<usize> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..2)
             .map(|_| {

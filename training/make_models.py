@@ -55,7 +55,13 @@ def cohort_case_seed(base_seed, index):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--train-cases", type=int, default=24)
-    ap.add_argument("--train-seed", type=int, default=1)
+    ap.add_argument("--train-seed", type=int, default=1, help="basic-family training cohort seed")
+    ap.add_argument("--clinical-train-cases", type=int, default=20)
+    ap.add_argument("--clinical-train-seed", type=int, default=6,
+                    help="clinical-family training cohort seed")
+    ap.add_argument("--clinical-heldout-seed", type=int, default=8)
+    ap.add_argument("--clinical-heldout-small", type=int, default=8)
+    ap.add_argument("--clinical-heldout-standard", type=int, default=3)
     ap.add_argument("--heldout-seed", type=int, default=2)
     ap.add_argument("--heldout-small", type=int, default=8)
     ap.add_argument("--heldout-standard", type=int, default=6)
@@ -73,22 +79,36 @@ def main():
     exe = ROOT / "target" / "release" / "cardiofuse"
     env = dict(os.environ, ORT_DYLIB_PATH=str(ort_dylib()))
     if not args.skip_train:
-        run([exe, "segmentation", "dataset", "--preset", "small", "--seed", args.train_seed,
-             "--count", args.train_cases, "--out", args.data])
+        # domain randomisation: both phantom families, one export each
+        cohorts = [("basic", args.train_seed, args.train_cases),
+                   ("clinical", args.clinical_train_seed, args.clinical_train_cases)]
+        folders, data = [], []
+        for family, seed, count in cohorts:
+            if count == 0:
+                continue
+            folder = args.data / family
+            command = (f"cardiofuse segmentation dataset --preset small --family {family} "
+                       f"--seed {seed} --count {count}")
+            run([exe, "segmentation", "dataset", "--preset", "small", "--family", family,
+                 "--seed", seed, "--count", count, "--out", folder])
+            folders.append(folder)
+            exported_family, version = json.loads((folder / "export.json").read_text())["generator"]
+            assert exported_family == family, (exported_family, family)
+            data.append({"generator": "cardiofuse phantom (preset small)", "family": family,
+                         "generator_version": version,
+                         "cohort_seed": seed, "cases": count,
+                         # every training patient, so `cardiofuse eval` can refuse cohorts that share one
+                         "case_seeds": [cohort_case_seed(seed, i) for i in range(count)],
+                         "command": command})
         provenance = json.dumps({
-            "data": {"generator": "cardiofuse phantom (preset small)", "family": "basic",
-                     "cohort_seed": args.train_seed, "cases": args.train_cases,
-                     # every training patient, so `cardiofuse eval` can refuse cohorts that share one
-                     "case_seeds": [cohort_case_seed(args.train_seed, i) for i in range(args.train_cases)],
-                     "command": f"cardiofuse segmentation dataset --preset small --seed {args.train_seed} "
-                                f"--count {args.train_cases}"},
+            "data": data,
             "command": "training/.venv/bin/python training/make_models.py " + " ".join(sys.argv[1:]),
         })
         # the two networks train side by side, one CPU thread each
         jobs = [
-            [PY, "training/train.py", "--data", args.data, "--task", "spect", "--out", args.out,
+            [PY, "training/train.py", "--data", *folders, "--task", "spect", "--out", args.out,
              "--seed", args.seed, "--epochs", args.spect_epochs, "--provenance", provenance],
-            [PY, "training/train.py", "--data", args.data, "--task", "cta", "--out", args.out,
+            [PY, "training/train.py", "--data", *folders, "--task", "cta", "--out", args.out,
              "--seed", args.seed, "--epochs", args.cta_epochs, "--time-budget-s", args.cta_budget_s,
              "--provenance", provenance],
         ]
@@ -101,15 +121,23 @@ def main():
                 sys.exit(f"training failed: {cmd[4:6]}")
     reports = {}
     args.data.mkdir(parents=True, exist_ok=True)
-    for preset, count in [("small", args.heldout_small), ("standard", args.heldout_standard)]:
+    heldout = [("basic", args.heldout_seed, "small", args.heldout_small),
+               ("basic", args.heldout_seed, "standard", args.heldout_standard),
+               ("clinical", args.clinical_heldout_seed, "small", args.clinical_heldout_small),
+               ("clinical", args.clinical_heldout_seed, "standard", args.clinical_heldout_standard)]
+    for family, seed, preset, count in heldout:
         if count == 0:
             continue
-        report = args.data / f"heldout_{preset}.json"
-        run([exe, "eval", "segmentation", "--preset", preset, "--seed", args.heldout_seed,
+        # the basic rows keep their old keys ("small", "standard")
+        key = preset if family == "basic" else f"{family}_{preset}"
+        report = args.data / f"heldout_{key}.json"
+        command = (f"cardiofuse eval segmentation --preset {preset} --family {family} "
+                   f"--seed {seed} --count {count}")
+        run([exe, "eval", "segmentation", "--preset", preset, "--family", family, "--seed", seed,
              "--count", count, "--cta-card", args.out / "cta_unet.json",
              "--spect-card", args.out / "spect_unet.json", "--out", report],
             env=env, stdout=subprocess.DEVNULL)
-        reports[preset] = json.loads(report.read_text())
+        reports[key] = (command, json.loads(report.read_text()))
     for stem, keys in [("cta_unet", ["mean_cta_lv_dice", "mean_cta_rv_dice", "mean_cta_lv_surface_mm",
                                      "mean_cta_seconds"]),
                        ("spect_unet", ["mean_spect_lv_dice", "mean_spect_lv_surface_mm",
@@ -117,10 +145,9 @@ def main():
         path = args.out / f"{stem}.json"
         card = json.loads(path.read_text())
         held = {}
-        for preset, r in reports.items():
-            held[preset] = {
-                "command": f"cardiofuse eval segmentation --preset {preset} --seed {args.heldout_seed} "
-                           f"--count {len(r['cases'])}",
+        for key, (command, r) in reports.items():
+            held[key] = {
+                "command": command,
                 "cases": len(r["cases"]),
                 "failed_cases": [c["case"] for c in r["cases"] if c.get("error")],
                 **{k: r[k] for k in keys},

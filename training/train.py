@@ -1,9 +1,10 @@
 """Trains one segmentation U-Net on samples exported by
 `cardiofuse segmentation dataset`, exports it to ONNX and writes its model card.
 
-    python training/train.py --data DIR --task cta|spect --out models --seed 7
+    python training/train.py --data DIR [DIR ...] --task cta|spect --out models --seed 7
 
-The split is by patient: the last `--val-cases` cases of the export are held out
+Several exports (e.g. one per phantom family) train one network together.
+The split is by patient: the last `--val-cases` cases of each export are held out
 for validation (the held-out *test* figures on the card come from
 `cardiofuse eval segmentation` on a separate cohort, see make_models.py).
 """
@@ -74,7 +75,8 @@ def predict(model, images, batch=32):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", required=True, type=Path)
+    ap.add_argument("--data", required=True, type=Path, nargs="+",
+                    help="export folders (one per family); validation takes the last cases of each")
     ap.add_argument("--task", required=True, choices=TASKS)
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--spec", default=Path(__file__).with_name("spec.json"), type=Path)
@@ -96,14 +98,23 @@ def main():
     spec = json.loads(args.spec.read_text())[args.task]
     classes = len(spec["classes"])
 
-    images = np.load(args.data / f"{args.task}_images.npy")
-    targets = np.load(args.data / f"{args.task}_targets.npy")
-    case = np.load(args.data / f"{args.task}_case.npy")
-    n_cases = int(case.max()) + 1
-    val = case >= n_cases - args.val_cases
-    xtr, ytr, xva, yva = images[~val], targets[~val], images[val], targets[val]
+    parts = {"xtr": [], "ytr": [], "xva": [], "yva": []}
+    n_cases = 0
+    for folder in args.data:
+        images = np.load(folder / f"{args.task}_images.npy")
+        targets = np.load(folder / f"{args.task}_targets.npy")
+        case = np.load(folder / f"{args.task}_case.npy")
+        n = int(case.max()) + 1
+        n_cases += n
+        val = case >= n - args.val_cases
+        parts["xtr"].append(images[~val])
+        parts["ytr"].append(targets[~val])
+        parts["xva"].append(images[val])
+        parts["yva"].append(targets[val])
+    xtr, ytr, xva, yva = (np.concatenate(parts[k]) for k in ("xtr", "ytr", "xva", "yva"))
+    n_val = args.val_cases * len(args.data)
     print(f"{args.task}: {len(xtr)} training / {len(xva)} validation images "
-          f"({n_cases - args.val_cases} / {args.val_cases} cases), {images.shape[1:]} px", flush=True)
+          f"({n_cases - n_val} / {n_val} cases), {xtr.shape[1:]} px", flush=True)
 
     model = UNet(classes, base=task["base"])
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)

@@ -5,7 +5,7 @@
 use super::case::{list_cases, CohortCase};
 use super::leakage::{
     check_cohort, default_registry_path, read_case_patient, CasePatient, CohortRegistry, Patient,
-    Purpose, TrainingSet, DEFAULT_FAMILY,
+    Purpose, TrainingSet,
 };
 use super::results::{from_csv, ResultRow};
 use super::run::{evaluate_cohort, CaseOutcome, EvaluationSettings, GivenParams};
@@ -73,6 +73,10 @@ pub struct CohortEvalArgs {
     /// Skip the Dice of the resampled SPECT myocardium (saves resampling time).
     #[arg(long)]
     pub no_dice: bool,
+    /// Keep each case's segmented surfaces (PLY) and landmark stage (JSON)
+    /// under this folder, to look into a failure.
+    #[arg(long)]
+    pub debug_dir: Option<PathBuf>,
     /// Use only the first N cases of the cohort.
     #[arg(long)]
     pub limit: Option<usize>,
@@ -264,6 +268,7 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
         without_coarse: !args.coarse_only,
         dice: !args.no_dice,
         given_params,
+        debug_dir: args.debug_dir.clone(),
         ..EvaluationSettings::default()
     };
     let threads = args.threads.max(1);
@@ -414,14 +419,18 @@ pub fn check_segmentation_cases(source: &CaseSource, cards: &[&PathBuf]) -> Resu
             (dir.clone(), patients)
         }
         CaseSource::Generated {
-            seed, first, count, ..
+            family,
+            seed,
+            first,
+            count,
+            ..
         } => (
             PathBuf::from(format!("(generated, base seed {seed})")),
             (*first..first.saturating_add(*count))
                 .map(|i| CasePatient {
                     case: format!("case-{i:03}"),
                     patient: Patient {
-                        family: DEFAULT_FAMILY.to_string(),
+                        family: family.name().to_string(),
                         seed: cohort_case_seed(*seed, i),
                     },
                 })

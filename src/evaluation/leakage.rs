@@ -171,8 +171,9 @@ pub struct TrainingSet {
 }
 
 impl TrainingSet {
-    /// Reads `training.data` of a card: `family` (default `basic`), then
-    /// `case_seeds` when listed, else `cohort_seed` + `cases`.
+    /// Reads `training.data` of a card — one cohort object or an array of
+    /// them: `family` (default `basic`), then `case_seeds` when listed, else
+    /// `cohort_seed` + `cases`.
     ///
     /// # Errors
     /// A `training.data` that is present but malformed (the message names the
@@ -185,41 +186,59 @@ impl TrainingSet {
                 patients: BTreeSet::new(),
             });
         };
-        let family = match data.get("family") {
-            None => DEFAULT_FAMILY.to_string(),
-            Some(f) => f
-                .as_str()
-                .ok_or_else(|| format!("{model}: training.data.family must be a string"))?
-                .to_string(),
-        };
-        let patients = if let Some(seeds) = data.get("case_seeds") {
-            let seeds = seeds.as_array().ok_or_else(|| {
-                format!("{model}: training.data.case_seeds must be an array of seeds")
-            })?;
-            seeds
-                .iter()
-                .map(|s| {
-                    s.as_u64()
-                        .map(|seed| Patient {
-                            family: family.clone(),
-                            seed,
-                        })
-                        .ok_or_else(|| {
-                            format!("{model}: training.data.case_seeds holds {s}, not a seed")
-                        })
-                })
-                .collect::<Result<_, _>>()?
-        } else {
-            let field = |name: &str| {
-                data.get(name).and_then(|v| v.as_u64()).ok_or_else(|| {
-                    format!("{model}: training.data needs case_seeds, or cohort_seed and cases")
-                        + &format!(" (missing or not a whole number: {name})")
-                })
-            };
-            derive_patients(&family, field("cohort_seed")?, field("cases")?)
-                .map_err(|e| format!("{model}: training.data: {e}"))?
+        // one cohort, or a list of them (training mixes families)
+        let patients = match data.as_array() {
+            Some(sets) => {
+                let mut all = BTreeSet::new();
+                for (i, set) in sets.iter().enumerate() {
+                    all.extend(patients_of_set(
+                        &format!("{model}: training.data[{i}]"),
+                        set,
+                    )?);
+                }
+                all
+            }
+            None => patients_of_set(&format!("{model}: training.data"), data)?,
         };
         Ok(TrainingSet { model, patients })
+    }
+}
+
+/// The patients of one `training.data` cohort object; `what` prefixes errors.
+fn patients_of_set(what: &str, data: &serde_json::Value) -> Result<BTreeSet<Patient>, String> {
+    let family = match data.get("family") {
+        None => DEFAULT_FAMILY.to_string(),
+        Some(f) => f
+            .as_str()
+            .ok_or_else(|| format!("{what}.family must be a string"))?
+            .to_string(),
+    };
+    if let Some(seeds) = data.get("case_seeds") {
+        let seeds = seeds
+            .as_array()
+            .ok_or_else(|| format!("{what}.case_seeds must be an array of seeds"))?;
+        seeds
+            .iter()
+            .map(|s| {
+                s.as_u64()
+                    .map(|seed| Patient {
+                        family: family.clone(),
+                        seed,
+                    })
+                    .ok_or_else(|| format!("{what}.case_seeds holds {s}, not a seed"))
+            })
+            .collect()
+    } else {
+        let field = |name: &str| {
+            data.get(name).and_then(|v| v.as_u64()).ok_or_else(|| {
+                format!(
+                    "{what} needs case_seeds, or cohort_seed and cases (missing or not a whole \
+                     number: {name})"
+                )
+            })
+        };
+        derive_patients(&family, field("cohort_seed")?, field("cases")?)
+            .map_err(|e| format!("{what}: {e}"))
     }
 }
 
@@ -407,6 +426,31 @@ mod tests {
         .unwrap();
         assert_eq!(t.patients.len(), 2);
         assert!(t.patients.iter().all(|p| p.family == "clinical"));
+    }
+
+    #[test]
+    fn a_list_of_training_cohorts_unions_their_patients_per_family() {
+        let t = TrainingSet::from_card(&card(serde_json::json!({"data": [
+            {"family": "basic", "case_seeds": [5, 9]},
+            {"family": "clinical", "case_seeds": [5]},
+            {"family": "clinical", "cohort_seed": 6, "cases": 2},
+        ]})))
+        .unwrap();
+        let basic = t.patients.iter().filter(|p| p.family == "basic").count();
+        let clinical: Vec<u64> = t
+            .patients
+            .iter()
+            .filter(|p| p.family == "clinical")
+            .map(|p| p.seed)
+            .collect();
+        assert_eq!(basic, 2);
+        assert_eq!(clinical.len(), 3);
+        assert!(clinical.contains(&5) && clinical.contains(&cohort_case_seed(6, 1)));
+        // one bad entry spoils the whole list, naming its index
+        let err = TrainingSet::from_card(&card(serde_json::json!({"data": [
+            {"case_seeds": [1]}, {"family": "clinical"}]})))
+        .unwrap_err();
+        assert!(err.contains("training.data[1]"), "{err}");
     }
 
     #[test]

@@ -11,6 +11,7 @@ use crate::pipeline::automatic::{
     CoarseStage,
 };
 use crate::pipeline::LandmarkStageParams;
+use crate::pointcloud::write_points;
 use crate::registration::{Method, Similarity};
 use crate::segmentation::{ModelPool, Models, SurfaceOptions, SPECT_LV_LABEL};
 use rayon::prelude::*;
@@ -31,13 +32,16 @@ pub struct EvaluationSettings {
     pub without_coarse: bool,
     /// Surface extraction from the segmented masks.
     pub surface: SurfaceOptions,
-    /// Landmark and coarse settings (default: the service's, RV-uptake septum cue).
+    /// Landmark and coarse settings (default: the service's, patient-frame septum cue).
     pub landmarks: LandmarkStageParams,
     /// Compute the Dice of the resampled SPECT myocardium (the slowest figure).
     pub dice: bool,
     /// Per method name, the parameters the user set (`--method-params`):
     /// the coarse-stage defaults of [`method_after_coarse`] leave those alone.
     pub given_params: GivenParams,
+    /// Where to keep each case's segmented surfaces and landmarks (for
+    /// looking into a failure); `None`: nothing is written.
+    pub debug_dir: Option<std::path::PathBuf>,
 }
 
 impl Default for EvaluationSettings {
@@ -53,6 +57,7 @@ impl Default for EvaluationSettings {
             landmarks: LandmarkStageParams::from_job_json(None).unwrap_or_default(),
             dice: true,
             given_params: Default::default(),
+            debug_dir: None,
         }
     }
 }
@@ -131,6 +136,39 @@ fn for_setting(method: &Method, coarse: bool, settings: &EvaluationSettings) -> 
     }
 }
 
+/// Writes the segmented surfaces (PLY) and the landmark stage (JSON) of one
+/// case into `dir`. Debug output: a write failure is logged, not raised.
+fn keep_debug(
+    dir: &std::path::Path,
+    segmented: &crate::pipeline::automatic::Segmented,
+    stage: Option<&Result<CoarseStage, String>>,
+) {
+    let write = || -> Result<(), Box<dyn std::error::Error>> {
+        std::fs::create_dir_all(dir)?;
+        write_points(&dir.join("cta_lv.ply"), &segmented.cta.lv_surface)?;
+        write_points(&dir.join("cta_rv.ply"), &segmented.cta.rv_surface)?;
+        write_points(&dir.join("spect_lv.ply"), &segmented.spect.lv_surface)?;
+        let json = match stage {
+            Some(Ok(s)) => serde_json::json!({
+                "cta": s.cta, "spect": s.spect, "coarse": s.coarse,
+                "spect_segmentation_frame": segmented.spect.frame,
+            }),
+            Some(Err(e)) => serde_json::json!({
+                "error": e, "spect_segmentation_frame": segmented.spect.frame,
+            }),
+            None => serde_json::json!({"coarse": "off"}),
+        };
+        std::fs::write(
+            dir.join("landmarks.json"),
+            serde_json::to_string_pretty(&json)?,
+        )?;
+        Ok(())
+    };
+    if let Err(e) = write() {
+        tracing::warn!(dir = %dir.display(), error = %e, "could not keep the debug output");
+    }
+}
+
 /// Runs the chain on one loaded case: segmentation of both images, landmarks
 /// and coarse similarity (once), then every method from the coarse result and
 /// from the identity; scores each against the truth. Failures are recorded in
@@ -154,6 +192,9 @@ pub fn evaluate_case(
             .map_err(|e| format!("landmarks/coarse: {e}"))
     });
     let coarse_s = t.elapsed().as_secs_f64();
+    if let Some(dir) = &settings.debug_dir {
+        keep_debug(&dir.join(&case.name), &segmented, stage.as_ref());
+    }
     let truth_mask = settings.dice.then(|| {
         pulled_label_voxels(
             &case.cta.geometry,

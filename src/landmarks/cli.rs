@@ -26,7 +26,8 @@ pub struct LandmarksArgs {
     #[arg(long)]
     pub spect_lv: PathBuf,
     /// SPECT image (NIfTI) in the same world as `--spect-lv`: enables the
-    /// RV-uptake septum cue, used unless `--params` sets `spect.septum`.
+    /// job's default septum cue (patient frame, RV uptake as its fallback),
+    /// used unless `--params` sets `spect.septum`.
     #[arg(long)]
     pub spect_image: Option<PathBuf>,
     /// Output JSON file (stdout when absent).
@@ -78,19 +79,19 @@ pub fn run(args: LandmarksArgs) -> anyhow::Result<()> {
         None => None,
     };
     if image.is_some() && raw.pointer("/spect/septum").is_none() {
-        params.spect.septum = super::spect::SeptumCue::RvUptake {
-            params: Default::default(),
-        };
+        params.spect.septum = super::spect::SeptumCue::patient_frame();
     }
     let cta_lv = read_points(&args.cta_lv)?;
     let cta_rv = read_points(&args.cta_rv)?;
     let spect_lv = read_points(&args.spect_lv)?;
     let cta = cta::detect(&cta_lv, &cta_rv, &params.cta).context("CTA landmarks")?;
-    let spect = match &image {
-        Some(img) => spect::detect_with_image(&spect_lv, img, &params.spect),
-        None => spect::detect(&spect_lv, &params.spect),
-    }
-    .context("SPECT landmarks")?;
+    let context = spect::SpectContext {
+        image: image.as_ref(),
+        cta: Some(spect::CtaFrame::from(&cta)),
+        lv_axis: None,
+    };
+    let spect =
+        spect::detect_in_context(&spect_lv, &context, &params.spect).context("SPECT landmarks")?;
     let coarse = coarse_register(
         &spect.kept_points,
         &cta_lv,

@@ -63,6 +63,21 @@ pub struct CtaParams {
     pub axis: AxisParams,
     /// Groove search.
     pub search: SearchParams,
+    /// Where the apex points in the patient's LPS frame (normal situs: left,
+    /// anterior, inferior; CT scanners always write that frame). `None`
+    /// trusts the cloud's shape alone.
+    pub anatomical_apex: Option<Vector3<f64>>,
+    /// An axis found further than this from `anatomical_apex` (degrees) is
+    /// searched again from it, and the closer of the two kept: a segmented
+    /// LV with a ragged base can make the shape test take the base for the
+    /// apex (phantom LV axes lie within 35° of left-anterior-inferior).
+    pub max_anatomical_deviation_deg: f64,
+}
+
+/// Left-anterior-inferior in LPS: the textbook LV long axis, about 55° from
+/// each body axis.
+pub fn left_anterior_inferior() -> Vector3<f64> {
+    Vector3::new(1.0, -1.0, -1.0).normalize()
 }
 
 impl CtaParams {
@@ -74,6 +89,20 @@ impl CtaParams {
     pub fn check(&self) -> Result<(), LandmarkError> {
         check_positive("contact_distance_mm", self.contact_distance_mm)?;
         check_positive("offset_fraction", self.offset_fraction)?;
+        if !(0.0..=180.0).contains(&self.max_anatomical_deviation_deg) {
+            return Err(LandmarkError::InvalidParameter {
+                name: "max_anatomical_deviation_deg",
+                reason: "must lie in 0–180°".into(),
+            });
+        }
+        if let Some(a) = self.anatomical_apex {
+            if !(a.norm().is_finite() && a.norm() > 0.0) {
+                return Err(LandmarkError::InvalidParameter {
+                    name: "anatomical_apex",
+                    reason: "must be a finite non-zero vector".into(),
+                });
+            }
+        }
         self.search.check()
     }
 }
@@ -88,6 +117,8 @@ impl Default for CtaParams {
             groove_rule: GrooveRule::MatchedOffset,
             axis: AxisParams::default(),
             search: SearchParams::default(),
+            anatomical_apex: Some(left_anterior_inferior()),
+            max_anatomical_deviation_deg: 60.0,
         }
     }
 }
@@ -136,6 +167,13 @@ pub struct CtaLandmarks {
     pub grooves: GrooveGeometry,
     /// Contact region summary.
     pub contact: ContactSummary,
+    /// Angle between the long axis and `anatomical_apex` (degrees).
+    #[serde(default)]
+    pub anatomical_deviation_deg: Option<f64>,
+    /// True when the shape-only axis was too far from the anatomical
+    /// direction and the search from that direction was kept.
+    #[serde(default)]
+    pub axis_searched_from_anatomy: bool,
     /// The contact points (LV then RV side), for the debug picture.
     #[serde(skip)]
     pub contact_points: Vec<Point3<f64>>,
@@ -180,7 +218,22 @@ pub fn detect(
     let mut contact_points = lv_contact.clone();
     contact_points.extend_from_slice(&rv_contact);
 
-    let axis = lv_axis::find_long_axis(lv, None, &params.axis)?;
+    let mut axis = lv_axis::find_long_axis(lv, None, &params.axis)?;
+    let mut axis_searched_from_anatomy = false;
+    let anatomical_deviation_deg = match params.anatomical_apex {
+        Some(expected) => {
+            let off = |a: &LongAxis| a.apex_direction.angle(&expected).to_degrees();
+            if off(&axis) > params.max_anatomical_deviation_deg {
+                let retry = lv_axis::find_long_axis(lv, Some(&expected), &params.axis)?;
+                if off(&retry) < off(&axis) {
+                    axis = retry;
+                    axis_searched_from_anatomy = true;
+                }
+            }
+            Some(off(&axis))
+        }
+        None => None,
+    };
     let lv_centre = centroid(lv).unwrap_or(axis.base);
     let rv_centre = centroid(rv).unwrap_or(axis.base);
     let towards_rv = rv_centre - lv_centre;
@@ -266,6 +319,8 @@ pub fn detect(
             plane_eigenvalues_mm2: eigenvalues,
             contact_plane,
         },
+        anatomical_deviation_deg,
+        axis_searched_from_anatomy,
         contact_points,
     })
 }

@@ -35,6 +35,20 @@
 //!      phantom draws it uniformly in 0–360°, and its LV is a body of
 //!      revolution, so neither `Anatomy` nor `Direction` can find the septum
 //!      there; see docs/landmarks.md).
+//!    * `PatientFrame` (the job default): both scanners write the patient's
+//!      LPS frame, and a patient lies supine on both tables, so once the
+//!      SPECT study's LV long axis agrees with the CTA's (within
+//!      `max_axis_disagreement_deg`) the SPECT header is that patient frame
+//!      and the CTA's septal normal is the septum prior (refined by coverage
+//!      as `Direction`). When the axes disagree — a short-axis volume written
+//!      without its reorientation, as the basic phantom does — the header
+//!      says nothing about the roll and the RV-uptake cue decides. Hot liver
+//!      or bowel next to the LV fools the RV-uptake cue (it takes the hottest
+//!      annulus for the RV); the patient frame does not look at counts. If
+//!      the configured apex hint gives an axis that disagrees, the search is
+//!      rerun once from the CTA's apex direction (the slice-centre refinement
+//!      converges to the cloud's own axis, so a header that is not a patient
+//!      frame still disagrees afterwards).
 //! 5. Short-axis plane, contraction search and Bézier grooves as for CTA
 //!    ([`junction::grooves`]).
 
@@ -73,6 +87,69 @@ pub enum SeptumCue {
         #[serde(default)]
         params: UptakeCueParams,
     },
+    /// The CTA's septal normal when the two LV axes say the SPECT header is
+    /// the patient frame, else the RV uptake; needs [`detect_in_context`]
+    /// with the CTA frame (and the image for the fallback).
+    PatientFrame {
+        /// Largest angle between the SPECT and CTA LV long axes (degrees) at
+        /// which the SPECT world is taken for the CTA's patient frame.
+        #[serde(default = "default_max_axis_disagreement_deg")]
+        max_axis_disagreement_deg: f64,
+        /// Settings of the RV-uptake fallback.
+        #[serde(default)]
+        rv_uptake: UptakeCueParams,
+    },
+}
+
+/// Default of `PatientFrame::max_axis_disagreement_deg`: a patient's
+/// repositioning between the two scanners is ≲ 10°, and each axis estimate
+/// adds a few degrees; a short-axis volume without its reorientation has its
+/// LV axis along volume z, ≥ 20° off any heart's axis in the body.
+pub const DEFAULT_MAX_AXIS_DISAGREEMENT_DEG: f64 = 20.0;
+
+fn default_max_axis_disagreement_deg() -> f64 {
+    DEFAULT_MAX_AXIS_DISAGREEMENT_DEG
+}
+
+/// The CTA's LV frame (CTA world), read by [`SeptumCue::PatientFrame`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CtaFrame {
+    /// Unit base → apex direction of the CTA LV.
+    pub apex_direction: Vector3<f64>,
+    /// Unit normal from the LV towards the septum / RV (⟂ the axis).
+    pub septal_normal: Vector3<f64>,
+}
+
+impl From<&super::cta::CtaLandmarks> for CtaFrame {
+    fn from(cta: &super::cta::CtaLandmarks) -> Self {
+        CtaFrame {
+            apex_direction: cta.long_axis.apex_direction,
+            septal_normal: cta.junction_plane.normal,
+        }
+    }
+}
+
+/// What the SPECT landmark search may read besides the LV cloud.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SpectContext<'a> {
+    /// The SPECT image (SPECT world), read by the RV-uptake cue.
+    pub image: Option<&'a Volume<f32>>,
+    /// The CTA's LV frame, read by the patient-frame cue.
+    pub cta: Option<CtaFrame>,
+    /// An independent base → apex direction (the SPECT segmentation's LV
+    /// frame, found in the image): used as the long axis's direction instead
+    /// of searching from `apex_hint` (which assumes a short-axis volume).
+    pub lv_axis: Option<Vector3<f64>>,
+}
+
+impl SeptumCue {
+    /// The job default: [`SeptumCue::PatientFrame`] with default settings.
+    pub fn patient_frame() -> Self {
+        SeptumCue::PatientFrame {
+            max_axis_disagreement_deg: DEFAULT_MAX_AXIS_DISAGREEMENT_DEG,
+            rv_uptake: UptakeCueParams::default(),
+        }
+    }
 }
 
 impl SeptumCue {
@@ -146,6 +223,18 @@ impl SpectParams {
         }
         match &self.septum {
             SeptumCue::RvUptake { params } => params.check(),
+            SeptumCue::PatientFrame {
+                max_axis_disagreement_deg,
+                rv_uptake,
+            } => {
+                if !(0.0..=90.0).contains(max_axis_disagreement_deg) {
+                    return Err(LandmarkError::InvalidParameter {
+                        name: "max_axis_disagreement_deg",
+                        reason: "must lie in 0–90°".into(),
+                    });
+                }
+                rv_uptake.check()
+            }
             SeptumCue::Anatomy | SeptumCue::Direction { .. } => Ok(()),
         }
     }
@@ -174,7 +263,8 @@ impl Default for SpectParams {
 /// What the septum search decided.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SeptumDecision {
-    /// `anatomy`, `direction` or `rv_uptake`.
+    /// `anatomy`, `direction`, `rv_uptake` or `patient_frame` (the cue that
+    /// decided: a patient-frame request that fell back reports `rv_uptake`).
     pub cue: String,
     /// Unit septal normal chosen (⟂ long axis).
     pub septal_normal: Vector3<f64>,
@@ -187,6 +277,13 @@ pub struct SeptumDecision {
     pub moved_from_prior_deg: f64,
     /// Contrast of the RV-uptake profile (`rv_uptake` only).
     pub uptake_contrast: Option<f64>,
+    /// Angle between the SPECT and CTA LV long axes (degrees), when the
+    /// patient-frame cue compared them.
+    #[serde(default)]
+    pub axis_disagreement_deg: Option<f64>,
+    /// Why the patient-frame cue fell back to the RV uptake, if it did.
+    #[serde(default)]
+    pub fallback_reason: Option<String>,
 }
 
 /// SPECT landmarks with everything the algorithm chose.
@@ -222,7 +319,7 @@ pub struct SpectLandmarks {
 /// along the long axis, [`LandmarkError::GrooveNotFound`],
 /// [`LandmarkError::InvalidParameter`].
 pub fn detect(lv: &[Point3<f64>], params: &SpectParams) -> Result<SpectLandmarks, LandmarkError> {
-    detect_impl(lv, None, params)
+    detect_in_context(lv, &SpectContext::default(), params)
 }
 
 /// [`detect`] with the SPECT image (SPECT world), which the
@@ -235,14 +332,26 @@ pub fn detect_with_image(
     image: &Volume<f32>,
     params: &SpectParams,
 ) -> Result<SpectLandmarks, LandmarkError> {
-    detect_impl(lv, Some(image), params)
+    let context = SpectContext {
+        image: Some(image),
+        ..SpectContext::default()
+    };
+    detect_in_context(lv, &context, params)
 }
 
-fn detect_impl(
+/// [`detect`] with everything the cues may read: the SPECT image
+/// ([`SeptumCue::RvUptake`]) and the CTA's LV frame
+/// ([`SeptumCue::PatientFrame`]).
+///
+/// # Errors
+/// As [`detect`]; [`LandmarkError::InvalidParameter`] when the cue needs
+/// what `context` lacks.
+pub fn detect_in_context(
     lv: &[Point3<f64>],
-    image: Option<&Volume<f32>>,
+    context: &SpectContext<'_>,
     params: &SpectParams,
 ) -> Result<SpectLandmarks, LandmarkError> {
+    let image = context.image;
     validate_cloud(lv, "spect-lv", MIN_POINTS)?;
     params.check()?;
 
@@ -255,7 +364,51 @@ fn detect_impl(
     let spacing = median_spacing(&kept, &tree);
 
     // long axis, then the RANSAC centre in the short-axis projection
-    let first = lv_axis::find_long_axis(&kept, params.apex_hint.as_ref(), &params.axis)?;
+    // an axis found in the image is kept as it is: the slice-centre
+    // refinement on a segmented cloud drifts towards whatever extra blobs the
+    // segmentation kept, and the image-based frame does not
+    let mut first = match context.lv_axis {
+        Some(axis) => {
+            let fixed = AxisParams {
+                iterations: 0,
+                ..params.axis.clone()
+            };
+            lv_axis::find_long_axis(&kept, Some(&axis), &fixed)?
+        }
+        None => lv_axis::find_long_axis(&kept, params.apex_hint.as_ref(), &params.axis)?,
+    };
+    let patient_frame = match (&params.septum, context.cta) {
+        (SeptumCue::PatientFrame { .. }, None) => {
+            return Err(LandmarkError::InvalidParameter {
+                name: "septum",
+                reason: "the patient_frame cue needs the CTA's LV frame (use detect_in_context)"
+                    .into(),
+            })
+        }
+        (
+            SeptumCue::PatientFrame {
+                max_axis_disagreement_deg,
+                ..
+            },
+            Some(cta),
+        ) => {
+            let angle = |d: &Vector3<f64>| d.angle(&cta.apex_direction).to_degrees();
+            if angle(&first.apex_direction) > *max_axis_disagreement_deg {
+                // retry from the CTA's direction: converges to the cloud's own axis
+                let retry =
+                    lv_axis::find_long_axis(&kept, Some(&cta.apex_direction), &params.axis)?;
+                if angle(&retry.apex_direction) <= *max_axis_disagreement_deg {
+                    first = retry;
+                }
+            }
+            Some((
+                cta,
+                angle(&first.apex_direction),
+                *max_axis_disagreement_deg,
+            ))
+        }
+        _ => None,
+    };
     let d = first.apex_direction;
     let e1 = any_orthogonal(&d);
     let e2 = d.cross(&e1);
@@ -318,20 +471,63 @@ fn detect_impl(
         full.iter().copied().max().unwrap_or(0),
     ];
     let mut uptake_contrast = None;
-    let (theta, cue, moved) = match &params.septum {
-        SeptumCue::RvUptake { params: cue_params } => {
-            let image = image.ok_or(LandmarkError::InvalidParameter {
-                name: "septum",
-                reason: "the rv_uptake cue needs the SPECT image (use detect_with_image)".into(),
-            })?;
-            let found = rv_uptake::septum_from_rv_uptake(image, &kept, &axis, cue_params)?;
-            uptake_contrast = Some(found.contrast);
-            (
-                found.septum.dot(&e2).atan2(found.septum.dot(&e1)),
-                "rv_uptake",
-                0.0,
-            )
+    let mut fallback_reason = None;
+    // the septum prior, refined within ±prior_window_deg when the coverage
+    // gains enough (see the module docs)
+    let from_direction = |septum: &Vector3<f64>, cue: &'static str| {
+        let s = septum - d * septum.dot(&d);
+        if !s.norm().is_finite() || s.norm() <= 0.1 * septum.norm() {
+            return Err(LandmarkError::Degenerate(
+                "the septum direction is (nearly) along the LV long axis".into(),
+            ));
         }
+        let theta_p = s.dot(&e2).atan2(s.dot(&e1));
+        let prior_cov = coverage_at(theta_p);
+        let k_max = (params.prior_window_deg / params.rotation_step_deg).floor() as i64;
+        let (best_theta, best_cov) = (-k_max..=k_max)
+            .map(|k| theta_p + k as f64 * step)
+            .map(|t| (t, coverage_at(t)))
+            .fold(
+                (theta_p, prior_cov),
+                |acc, x| if x.1 > acc.1 { x } else { acc },
+            );
+        Ok(
+            if best_cov as f64 >= (1.0 + params.min_coverage_gain) * prior_cov as f64 {
+                (best_theta, cue, (best_theta - theta_p).abs().to_degrees())
+            } else {
+                (theta_p, cue, 0.0)
+            },
+        )
+    };
+    let mut from_uptake = |cue_params: &UptakeCueParams| {
+        let image = image.ok_or(LandmarkError::InvalidParameter {
+            name: "septum",
+            reason: "the rv_uptake cue needs the SPECT image (use detect_with_image)".into(),
+        })?;
+        let found = rv_uptake::septum_from_rv_uptake(image, &kept, &axis, cue_params)?;
+        uptake_contrast = Some(found.contrast);
+        Ok::<_, LandmarkError>((
+            found.septum.dot(&e2).atan2(found.septum.dot(&e1)),
+            "rv_uptake",
+            0.0,
+        ))
+    };
+    let (theta, cue, moved) = match &params.septum {
+        SeptumCue::RvUptake { params: cue_params } => from_uptake(cue_params)?,
+        SeptumCue::PatientFrame { rv_uptake, .. } => match patient_frame {
+            Some((cta, angle, max)) if angle <= max => {
+                from_direction(&cta.septal_normal, "patient_frame")?
+            }
+            _ => {
+                let angle = patient_frame.map_or(f64::NAN, |p| p.1);
+                fallback_reason = Some(format!(
+                    "the SPECT and CTA LV axes differ by {angle:.0}°: the SPECT header is not \
+                     the CTA's patient frame"
+                ));
+                from_uptake(rv_uptake)?
+            }
+        },
+        SeptumCue::Direction { septum } => from_direction(septum, "direction")?,
         SeptumCue::Anatomy => {
             // circular [1 2 1] smoothing so that one noisy angle does not win
             let smooth =
@@ -340,33 +536,6 @@ fn detect_impl(
                 .max_by_key(|&k| (smooth(k), std::cmp::Reverse(k)))
                 .unwrap_or(0);
             (best as f64 * step, "anatomy", 0.0)
-        }
-        SeptumCue::Direction { septum } => {
-            let s = septum - d * septum.dot(&d);
-            if !s.norm().is_finite() || s.norm() <= 0.1 * septum.norm() {
-                return Err(LandmarkError::Degenerate(
-                    "the septum direction is (nearly) along the LV long axis".into(),
-                ));
-            }
-            let theta_p = s.dot(&e2).atan2(s.dot(&e1));
-            let prior_cov = coverage_at(theta_p);
-            let k_max = (params.prior_window_deg / params.rotation_step_deg).floor() as i64;
-            let (best_theta, best_cov) = (-k_max..=k_max)
-                .map(|k| theta_p + k as f64 * step)
-                .map(|t| (t, coverage_at(t)))
-                .fold(
-                    (theta_p, prior_cov),
-                    |acc, x| if x.1 > acc.1 { x } else { acc },
-                );
-            if best_cov as f64 >= (1.0 + params.min_coverage_gain) * prior_cov as f64 {
-                (
-                    best_theta,
-                    "direction",
-                    (best_theta - theta_p).abs().to_degrees(),
-                )
-            } else {
-                (theta_p, "direction", 0.0)
-            }
         }
     };
     let u = normal_at(theta);
@@ -395,6 +564,8 @@ fn detect_impl(
             coverage_range,
             moved_from_prior_deg: moved,
             uptake_contrast,
+            axis_disagreement_deg: patient_frame.map(|p| p.1),
+            fallback_reason,
         },
         circle,
         circle_frame: [origin.coords, e1, e2],

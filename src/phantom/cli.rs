@@ -27,7 +27,8 @@ pub enum FamilyArg {
 }
 
 impl FamilyArg {
-    fn family(self) -> Family {
+    /// The library's family.
+    pub fn family(self) -> Family {
         match self {
             FamilyArg::Basic => Family::Basic,
             FamilyArg::Clinical => Family::Clinical,

@@ -36,6 +36,17 @@ impl Family {
         }
     }
 
+    /// Version of the family's generator: a case is its family, this version
+    /// and its seed. The basic family is frozen at 1 (byte-identical per seed,
+    /// tests/phantom_basic_unchanged.rs); the clinical one is
+    /// [`super::clinical::GENERATOR_VERSION`].
+    pub fn generator_version(self) -> u32 {
+        match self {
+            Family::Basic => 1,
+            Family::Clinical => super::clinical::GENERATOR_VERSION,
+        }
+    }
+
     /// `true` for [`Family::Basic`] (its truth.json omits the field, as before).
     pub fn is_basic(&self) -> bool {
         *self == Family::Basic

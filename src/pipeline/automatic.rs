@@ -122,8 +122,9 @@ pub struct CoarseStage {
     pub coarse: CoarseRegistration,
 }
 
-/// Finds the landmarks on the segmented surfaces. `spect_image` is the SPECT
-/// volume (read by the RV-uptake septum cue).
+/// Finds the landmarks on the segmented surfaces, the CTA's first: its LV
+/// frame is the SPECT septum prior (patient-frame cue). `spect_image` is the
+/// SPECT volume (read by the RV-uptake cue).
 ///
 /// # Errors
 /// [`PipelineError::Landmarks`] naming the study and what failed.
@@ -133,8 +134,13 @@ pub fn find_landmarks(
     params: &LandmarkStageParams,
 ) -> Result<(CtaLandmarks, SpectLandmarks), PipelineError> {
     let cta = find_cta_landmarks(segmented, params)?;
+    let context = spect_landmarks::SpectContext {
+        image: Some(spect_image),
+        cta: Some(spect_landmarks::CtaFrame::from(&cta)),
+        lv_axis: Some(-segmented.spect.frame.axis.into_inner()),
+    };
     let spect =
-        spect_landmarks::detect_with_image(&segmented.spect.lv_surface, spect_image, &params.spect)
+        spect_landmarks::detect_in_context(&segmented.spect.lv_surface, &context, &params.spect)
             .map_err(|source| PipelineError::Landmarks {
                 which: "spect",
                 source,

@@ -258,8 +258,8 @@ pub struct LandmarkStageParams {
 
 impl LandmarkStageParams {
     /// The settings of a job's `landmarks` object (`None`: all defaults). The
-    /// SPECT septum cue defaults to the RV free-wall uptake in the SPECT image
-    /// (the cue that meets the coarse targets on the phantom cohort;
+    /// SPECT septum cue defaults to the patient frame (the CTA's septum when
+    /// the LV axes agree, else the RV free-wall uptake in the SPECT image;
     /// docs/landmarks.md) unless `spect.septum` is given.
     ///
     /// # Errors
@@ -271,9 +271,7 @@ impl LandmarkStageParams {
         let mut params: LandmarkStageParams = serde_json::from_value(raw.clone())
             .map_err(|e| InvalidSpec(format!("landmarks: {e}")))?;
         if raw.pointer("/spect/septum").is_none() {
-            params.spect.septum = SeptumCue::RvUptake {
-                params: Default::default(),
-            };
+            params.spect.septum = SeptumCue::patient_frame();
         }
         params.check()?;
         Ok(params)
@@ -737,9 +735,9 @@ mod tests {
     }
 
     #[test]
-    fn landmark_settings_default_to_the_rv_uptake_cue_unless_given() {
+    fn landmark_settings_default_to_the_patient_frame_cue_unless_given() {
         let p = LandmarkStageParams::from_job_json(None).unwrap();
-        assert!(matches!(p.spect.septum, SeptumCue::RvUptake { .. }));
+        assert!(matches!(p.spect.septum, SeptumCue::PatientFrame { .. }));
         let given = serde_json::json!({"spect": {"septum": {"cue": "anatomy"}}});
         let p = LandmarkStageParams::from_job_json(Some(&given)).unwrap();
         assert_eq!(p.spect.septum, SeptumCue::Anatomy);

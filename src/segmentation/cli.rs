@@ -6,6 +6,7 @@
 use super::cohort::{evaluate_cohort, export_training_data, CaseSource};
 use super::dataset::{check_training_spec, TrainingSpec};
 use super::{Models, ModelsConfig, OrtRuntime, SegmentOptions};
+use crate::phantom::cli::FamilyArg;
 use crate::phantom::Preset;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
@@ -38,6 +39,9 @@ pub struct CasesArgs {
     /// Generate cases in memory with this preset (instead of --cohort).
     #[arg(long, value_enum)]
     pub preset: Option<PresetArg>,
+    /// Generator family of generated cases.
+    #[arg(long, value_enum, default_value = "basic", conflicts_with = "cohort")]
+    pub family: FamilyArg,
     /// Cohort base seed for generated cases.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -58,6 +62,7 @@ impl CasesArgs {
         Ok(match (&self.cohort, self.preset) {
             (Some(dir), _) => CaseSource::Folder(dir.clone()),
             (None, Some(p)) => CaseSource::Generated {
+                family: self.family.family(),
                 preset: p.into(),
                 seed: self.seed,
                 first: self.first,

@@ -13,7 +13,7 @@ use super::spect::spect_polar_grid;
 use super::spect::{segment_spect, SPECT_LV_LABEL};
 use super::surface::surface_points;
 use super::SegmentOptions;
-use crate::phantom::Preset;
+use crate::phantom::{Family, Preset};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -27,6 +27,8 @@ pub enum CaseSource {
     /// Cases generated in memory: indices `first..first + count` of the cohort with
     /// base seed `seed` (the same per-case seeds `phantom cohort` uses).
     Generated {
+        /// Generator family.
+        family: Family,
         /// Phantom preset.
         preset: Preset,
         /// Cohort base seed.
@@ -54,13 +56,14 @@ impl CaseSource {
                 }
             }
             CaseSource::Generated {
+                family,
                 preset,
                 seed,
                 first,
                 count,
             } => {
                 for index in *first..first + count {
-                    visit(LabelledCase::generate(*preset, *seed, index)?)?;
+                    visit(LabelledCase::generate(*family, *preset, *seed, index)?)?;
                 }
             }
         }
@@ -77,6 +80,8 @@ pub struct ExportSummary {
     pub cta_slices: Vec<usize>,
     /// SPECT polar images per case.
     pub spect_images: Vec<usize>,
+    /// Generator family and version of generated cases (`None` for a folder).
+    pub generator: Option<(String, u32)>,
 }
 
 /// Writes `cta_images.npy` / `cta_targets.npy` / `cta_case.npy` and the SPECT
@@ -109,6 +114,12 @@ pub fn export_training_data(
         cases: Vec::new(),
         cta_slices: Vec::new(),
         spect_images: Vec::new(),
+        generator: match source {
+            CaseSource::Generated { family, .. } => {
+                Some((family.name().to_string(), family.generator_version()))
+            }
+            CaseSource::Folder(_) => None,
+        },
     };
     source.for_each(|case| {
         let index = summary.cases.len().min(255) as u8;

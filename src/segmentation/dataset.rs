@@ -12,7 +12,9 @@ use super::slices::{AxialSlicing, SliceFrame};
 use super::spect::{spect_network_input, SPECT_CLASSES, SPECT_LV_LABEL};
 use super::SegmentationError;
 use crate::imaging::{read_nifti, ImagingError, LoadOptions, Volume};
-use crate::phantom::{cohort_case_seed, generate, PhantomConfig, PhantomError, Preset, Truth};
+use crate::phantom::{
+    cohort_case_seed, generate, Family, PhantomConfig, PhantomError, Preset, Truth,
+};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -148,14 +150,19 @@ impl LabelledCase {
         })
     }
 
-    /// Generates case `index` of the cohort `cardiofuse phantom cohort --seed base_seed`
-    /// would write (same per-case seed), in memory.
+    /// Generates case `index` of the cohort `cardiofuse phantom cohort --seed
+    /// base_seed --family <family>` would write (same per-case seed), in memory.
     ///
     /// # Errors
     /// [`DatasetError::Phantom`].
-    pub fn generate(preset: Preset, base_seed: u64, index: u64) -> Result<Self, DatasetError> {
+    pub fn generate(
+        family: Family,
+        preset: Preset,
+        base_seed: u64,
+        index: u64,
+    ) -> Result<Self, DatasetError> {
         let seed = cohort_case_seed(base_seed, index);
-        let p = generate(&PhantomConfig::preset(preset, seed))?;
+        let p = generate(&PhantomConfig::family_preset(family, preset, seed))?;
         Ok(LabelledCase {
             name: format!("case-{index:03}"),
             cta: p.cta,
