@@ -108,7 +108,20 @@ pub mod artifact {
     pub const POLAR_PNG: &str = "polar_map.png";
     /// Automatic methods: 17-segment uptake and territories.
     pub const POLAR_JSON: &str = "polar_map.json";
+    /// DICOM Spatial Registration: the linear part, SPECT frame → CTA frame.
+    pub const REGISTRATION_DCM: &str = "registration.dcm";
+    /// DICOM Deformable Spatial Registration: the whole map (the same as `displacement.nii.gz`).
+    pub const DEFORMABLE_REGISTRATION_DCM: &str = "deformable_registration.dcm";
+    /// DICOM NM multi-frame: the SPECT on the CTA grid, in the CTA frame of reference.
+    pub const SPECT_ON_CTA_DCM: &str = "spect_on_cta.dcm";
+    /// DICOM Secondary Capture (RGB) of `fused_preview.png`.
+    pub const PREVIEW_DCM: &str = "fused_preview.dcm";
+    /// Automatic methods: DICOM Secondary Capture (RGB) of `polar_map.png`.
+    pub const POLAR_DCM: &str = "polar_map.dcm";
 }
+
+/// Media type of the DICOM artifacts (Part 10 files).
+pub const DICOM_MEDIA_TYPE: &str = "application/dicom";
 
 /// The segmentation models the automatic methods use, or why there are none.
 #[derive(Debug, Clone)]

@@ -96,10 +96,14 @@ async fn scanner_job_runs_to_success_with_artifacts_matching_the_oracle() {
     assert_eq!(
         names,
         [
+            "deformable_registration.dcm",
             "displacement.nii.gz",
+            "fused_preview.dcm",
             "fused_preview.png",
+            "registration.dcm",
             "report.html",
             "report.json",
+            "spect_on_cta.dcm",
             "spect_on_cta.nii.gz",
             "transform.json",
             "transform.tfm"

@@ -77,10 +77,14 @@ fn scanner_and_manual_write_the_shapes_every_method_writes() {
     assert_eq!(
         names,
         [
+            "deformable_registration.dcm",
             "displacement.nii.gz",
+            "fused_preview.dcm",
             "fused_preview.png",
+            "registration.dcm",
             "report.html",
             "report.json",
+            "spect_on_cta.dcm",
             "spect_on_cta.nii.gz",
             "transform.json",
             "transform.tfm"

@@ -10,6 +10,7 @@
 //! Every export states its direction in its name.
 
 pub mod canvas;
+pub mod dicom;
 pub mod displacement_nifti;
 pub mod field;
 pub mod fuse;

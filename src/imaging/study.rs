@@ -55,6 +55,9 @@ pub struct LoadedStudy {
     pub format: StudyFormat,
     /// Identifying metadata (empty for NIfTI).
     pub metadata: StudyMetadata,
+    /// The source's patient, study and series attributes (`None` for NIfTI),
+    /// for writing results back as DICOM; never logged.
+    pub dicom_source: Option<super::dicom::DicomSource>,
 }
 
 /// The format of one input, from its first bytes.
@@ -130,6 +133,7 @@ pub fn load_study(inputs: &[PathBuf], options: &LoadOptions) -> Result<LoadedStu
                 volume: read_nifti(&inputs[0], options)?,
                 format: StudyFormat::Nifti,
                 metadata: StudyMetadata::default(),
+                dicom_source: None,
             })
         }
         Sniffed::Zip => {

@@ -2,8 +2,11 @@
 //!
 //! Every job writes `spect_on_cta.nii.gz`, `displacement.nii.gz`,
 //! `transform.json`, `transform.tfm`, `fused_preview.png` (when the preview
-//! can be drawn), `report.html` and `report.json`; the automatic methods add
-//! what their stages found (labels, surfaces, landmarks, polar map). Nothing
+//! can be drawn), `report.html` and `report.json`, and the same results as
+//! DICOM (`registration.dcm`, `deformable_registration.dcm`,
+//! `spect_on_cta.dcm`, `fused_preview.dcm`: `docs/dicom-results.md`); the
+//! automatic methods add what their stages found (labels, surfaces,
+//! landmarks, polar map and `polar_map.dcm`). Nothing
 //! is written that the job did not compute: a `scanner` job has no labels,
 //! so no polar map and no landmark files.
 
@@ -217,7 +220,7 @@ fn write_preview(
     fused: &FusedResult,
     figures: &mut Vec<Figure>,
     notes: &mut Vec<String>,
-) -> Result<(), PipelineError> {
+) -> Result<Option<Vec<u8>>, PipelineError> {
     let (centre, caption) = match registered
         .automatic
         .as_ref()
@@ -239,13 +242,16 @@ fn write_preview(
                 Figure {
                     title: "Fused preview".into(),
                     caption: caption.into(),
-                    png,
+                    png: png.clone(),
                 },
             );
+            Ok(Some(png))
         }
-        Err(e) => notes.push(format!("no fused preview: {e}")),
+        Err(e) => {
+            notes.push(format!("no fused preview: {e}"));
+            Ok(None)
+        }
     }
-    Ok(())
 }
 
 /// The polar map on the CTA LV frame (automatic methods that found the CTA landmarks).
@@ -255,7 +261,7 @@ fn write_polar_map(
     fused: &FusedResult,
     figures: &mut Vec<Figure>,
     notes: &mut Vec<String>,
-) -> Result<Option<PolarMap>, PipelineError> {
+) -> Result<Option<(PolarMap, Vec<u8>)>, PipelineError> {
     let Some(cta_landmarks) = parts.and_then(|p| p.cta_landmarks.as_ref()) else {
         return Ok(None);
     };
@@ -278,9 +284,95 @@ fn write_polar_map(
         title: "Polar map".into(),
         caption: "17-segment AHA bullseye of SPECT uptake on the CTA LV, LAD/LCX/RCA territories"
             .into(),
-        png,
+        png: png.clone(),
     });
-    Ok(Some(map))
+    Ok(Some((map, png)))
+}
+
+/// The results as DICOM (`docs/dicom-results.md`): both registrations, the
+/// resampled SPECT and the pictures, in the CTA's study.
+fn write_dicom(
+    out: &mut Artifacts<'_>,
+    request: &PipelineRequest,
+    registered: &Registered,
+    fused: &FusedResult,
+    pictures: [Option<&[u8]>; 2],
+) -> Result<(), PipelineError> {
+    use crate::fusion::dicom::{self as dcm, RegistrationMethod, ResultStudy};
+    let source = |volume: &Path| {
+        crate::imaging::DicomSource::read_beside(volume)
+            .map_err(|e| Artifacts::io_error(crate::imaging::DICOM_SOURCE_FILE, e))
+    };
+    let cta = source(&request.cta_volume)?;
+    let spect = source(&request.spect_volume)?;
+    let name = registered.method.name();
+    let method = match name {
+        "scanner" => RegistrationMethod::AcquisitionEquipment,
+        "manual" => RegistrationMethod::Unspecified,
+        _ => RegistrationMethod::ImageContent,
+    };
+    let study = ResultStudy::new(
+        cta.as_ref(),
+        spect.as_ref(),
+        name,
+        env!("CARGO_PKG_VERSION"),
+        time::OffsetDateTime::now_utc(),
+    );
+    let linear = registered.spect_to_cta.linear_part();
+    let f = &fused.fused;
+    let encode = |name: &str, r: Result<Vec<u8>, dcm::DicomError>| {
+        r.map_err(|e| Artifacts::io_error(name, std::io::Error::other(e.to_string())))
+    };
+    let objects = [
+        (
+            artifact::REGISTRATION_DCM,
+            encode(
+                artifact::REGISTRATION_DCM,
+                dcm::spatial_registration(&study, &linear, method),
+            )?,
+        ),
+        (
+            artifact::DEFORMABLE_REGISTRATION_DCM,
+            encode(
+                artifact::DEFORMABLE_REGISTRATION_DCM,
+                dcm::deformable_registration(&study, &linear, &f.field, method),
+            )?,
+        ),
+        (
+            artifact::SPECT_ON_CTA_DCM,
+            encode(
+                artifact::SPECT_ON_CTA_DCM,
+                dcm::resampled_spect(&study, &f.spect_on_cta),
+            )?,
+        ),
+    ];
+    for (name, bytes) in objects {
+        out.bytes(name, super::DICOM_MEDIA_TYPE, &bytes)?;
+    }
+    let [preview, polar] = pictures;
+    for (name, png, number, description) in [
+        (
+            artifact::PREVIEW_DCM,
+            preview,
+            9004,
+            "Fused SPECT/CTA planes",
+        ),
+        (
+            artifact::POLAR_DCM,
+            polar,
+            9005,
+            "SPECT polar map on the CTA LV",
+        ),
+    ] {
+        if let Some(png) = png {
+            let bytes = encode(
+                name,
+                dcm::secondary_capture(&study, png, number, description),
+            )?;
+            out.bytes(name, super::DICOM_MEDIA_TYPE, &bytes)?;
+        }
+    }
+    Ok(())
 }
 
 /// Every figure of the job, stage times first.
@@ -351,7 +443,7 @@ pub(super) fn write(
         write_automatic(&mut out, parts, &registered, &mut figures)?;
     }
     clock.advance(0.6);
-    write_preview(&mut out, cta, &registered, &fused, &mut figures, &mut notes)?;
+    let preview = write_preview(&mut out, cta, &registered, &fused, &mut figures, &mut notes)?;
     let polar = write_polar_map(
         &mut out,
         registered.automatic.as_deref(),
@@ -359,6 +451,17 @@ pub(super) fn write(
         &mut figures,
         &mut notes,
     )?;
+    write_dicom(
+        &mut out,
+        request,
+        &registered,
+        &fused,
+        [
+            preview.as_deref(),
+            polar.as_ref().map(|(_, png)| png.as_slice()),
+        ],
+    )?;
+    let polar = polar.map(|(map, _)| map);
     clock.end();
 
     let metrics = job_metrics(&clock, &registered, &fused);

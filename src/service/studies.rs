@@ -145,6 +145,10 @@ fn decode(
     }
     let volume_path = staging.join(STUDY_VOLUME);
     imaging::write_nifti_gz(&volume_path, &loaded.volume)?;
+    if let Some(source) = &loaded.dicom_source {
+        // results are written back as DICOM into this patient's study
+        source.write_into(staging).map_err(AppError::internal)?;
+    }
     let (volume_bytes, volume_sha256) = sha256_file(&volume_path).map_err(AppError::internal)?;
     Ok(Decoded {
         format: loaded.format,

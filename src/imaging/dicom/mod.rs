@@ -11,6 +11,7 @@ mod parse;
 mod pixels;
 mod scan;
 mod series;
+mod source;
 
 use std::collections::BTreeMap;
 
@@ -25,6 +26,7 @@ use super::study::{LoadedStudy, StudyFormat, StudyMetadata};
 use attributes::{float, text, uint};
 
 pub use scan::MAX_SEQUENCE_DEPTH;
+pub use source::{DicomSource, SourceInstance, DICOM_SOURCE_FILE};
 
 /// One parsed DICOM file.
 pub(crate) struct Instance {
@@ -137,6 +139,7 @@ pub(crate) fn load_files(
         volume,
         format,
         metadata: metadata(&instances[0].object, options.keep_patient_identity),
+        dicom_source: Some(DicomSource::capture(&instances)),
     })
 }
 
