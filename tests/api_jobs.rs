@@ -113,6 +113,10 @@ async fn scanner_job_runs_to_success_with_artifacts_matching_the_oracle() {
         let bytes = artifact_bytes(&app, &id, a["name"].as_str().unwrap()).await;
         assert_eq!(a["bytes"], bytes.len());
         assert_eq!(a["sha256"], sha256_hex(&bytes));
+        if a["name"].as_str().unwrap().ends_with(".dcm") {
+            assert_eq!(a["media_type"], "application/dicom");
+            assert_eq!(&bytes[128..132], b"DICM");
+        }
     }
     check_fused(
         &artifact_bytes(&app, &id, "spect_on_cta.nii.gz").await,

@@ -367,6 +367,20 @@ async fn dicom_series_uploads_as_many_parts_or_one_zip_without_echoing_patient_d
     assert_eq!(s["dims"], serde_json::json!([4, 3, 3]));
     let concatenated: Vec<u8> = slices.concat();
     assert_eq!(s["sha256"], sha256_hex(&concatenated));
+    // the source headers stay beside the volume for the DICOM results
+    let id = s["id"].as_str().unwrap();
+    let sidecar = files_under(dir.path())
+        .into_iter()
+        .find(|p| p.ends_with(format!("{id}/dicom_source.json")))
+        .expect("a DICOM upload keeps dicom_source.json");
+    let source: cardiofuse::imaging::DicomSource =
+        serde_json::from_slice(&std::fs::read(dir.path().join(sidecar)).unwrap()).unwrap();
+    assert_eq!(source.patient_id.as_deref(), Some("FIX-1"));
+    assert_eq!(source.instances.len(), 3);
+    assert!(
+        !format!("{source:?}").contains("FIX-1"),
+        "Debug names no patient"
+    );
 
     let zip = fixture::zip_of(&slices);
     let r = app

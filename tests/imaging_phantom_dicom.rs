@@ -55,3 +55,61 @@ fn phantom_nm_multiframe_reloads_as_written() {
     assert_same_grid(&study.volume.geometry, &spect.geometry);
     assert_eq!(study.volume.data, spect.data);
 }
+
+/// The ingest keeps what the DICOM results are written from: the patient,
+/// study and series attributes and every instance's UIDs; NIfTI keeps none.
+#[test]
+fn dicom_ingest_keeps_the_source_headers_for_the_results() {
+    use cardiofuse::phantom::dicom::phantom_uid;
+    let g = oblique([5, 4, 3], [1.0, 1.0, 2.0]);
+    let cta = Volume::new(g.clone(), vec![0.0; g.voxel_count()]).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    write_ct_series(dir.path(), &cta, 11).unwrap();
+    let files: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    let study = load_study(&files, &LoadOptions::default()).unwrap();
+    let source = study.dicom_source.expect("DICOM keeps its source");
+    assert_eq!(source.patient_name.as_deref(), Some("Phantom^Seed11"));
+    assert_eq!(source.patient_id.as_deref(), Some("PHANTOM-11"));
+    assert_eq!(source.study_instance_uid, Some(phantom_uid(11, "study")));
+    assert_eq!(
+        source.series_instance_uid,
+        Some(phantom_uid(11, "cta-series"))
+    );
+    assert_eq!(
+        source.frame_of_reference_uid,
+        Some(phantom_uid(11, "cta-frame-of-reference"))
+    );
+    assert_eq!(source.modality.as_deref(), Some("CT"));
+    let mut uids: Vec<String> = source
+        .instances
+        .iter()
+        .map(|i| i.sop_instance_uid.clone())
+        .collect();
+    uids.sort();
+    let mut expected: Vec<String> = (0..3)
+        .map(|k| phantom_uid(11, &format!("cta-slice-{k}")))
+        .collect();
+    expected.sort();
+    assert_eq!(uids, expected);
+    // `{:?}` of a study is safe to log
+    let debug = format!("{source:?}");
+    assert!(
+        !debug.contains("Phantom^Seed11") && !debug.contains("PHANTOM-11"),
+        "{debug}"
+    );
+    // the sidecar round-trips beside a volume
+    let volume = dir.path().join("volume.nii.gz");
+    source.write_into(dir.path()).unwrap();
+    assert_eq!(
+        cardiofuse::imaging::DicomSource::read_beside(&volume).unwrap(),
+        Some(source)
+    );
+    let empty = tempfile::tempdir().unwrap();
+    assert_eq!(
+        cardiofuse::imaging::DicomSource::read_beside(&empty.path().join("volume.nii.gz")).unwrap(),
+        None
+    );
+}

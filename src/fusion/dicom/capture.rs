@@ -91,3 +91,56 @@ pub fn secondary_capture(
     ));
     to_part10(o)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_support::{read, text};
+    use super::*;
+
+    fn png(color: png::ColorType, w: u32, h: u32, data: &[u8]) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut encoder = png::Encoder::new(&mut out, w, h);
+        encoder.set_color(color);
+        encoder.set_depth(png::BitDepth::Eight);
+        encoder
+            .write_header()
+            .unwrap()
+            .write_image_data(data)
+            .unwrap();
+        out
+    }
+
+    #[test]
+    fn secondary_capture_holds_the_png_pixels_as_rgb() {
+        let study = ResultStudy::new(None, None, "t", "0", time::OffsetDateTime::UNIX_EPOCH);
+        let (w, h) = (5u32, 3u32);
+        let rgb: Vec<u8> = (0..w * h * 3).map(|n| (n * 17 % 256) as u8).collect();
+        let grey: Vec<u8> = (0..w * h).map(|n| (n * 29 % 256) as u8).collect();
+        for (color, data, expected) in [
+            (png::ColorType::Rgb, rgb.clone(), rgb.clone()),
+            (
+                png::ColorType::Grayscale,
+                grey.clone(),
+                grey.iter().flat_map(|&g| [g; 3]).collect(),
+            ),
+        ] {
+            let bytes = secondary_capture(&study, &png(color, w, h, &data), 9004, "x").unwrap();
+            let o = read(&bytes);
+            assert_eq!(
+                text(&o, tags::SOP_CLASS_UID),
+                uids::SECONDARY_CAPTURE_IMAGE_STORAGE
+            );
+            assert_eq!(text(&o, tags::PHOTOMETRIC_INTERPRETATION), "RGB");
+            assert_eq!(text(&o, tags::ROWS), h.to_string());
+            assert_eq!(text(&o, tags::COLUMNS), w.to_string());
+            let pixels = o.element(tags::PIXEL_DATA).unwrap().to_bytes().unwrap();
+            assert_eq!(&pixels[..expected.len()], &expected[..]);
+            // even length: at most one padding byte
+            assert!(pixels.len() - expected.len() <= 1);
+        }
+        assert!(matches!(
+            secondary_capture(&study, b"not a png", 1, "x"),
+            Err(DicomError::Input(_))
+        ));
+    }
+}

@@ -35,7 +35,7 @@ fn rescale(values: &[f32]) -> (f64, f64) {
         });
     let parse = |v: f64| ds(v).parse::<f64>().unwrap_or(v);
     let intercept = parse(lo);
-    if !(hi > intercept) {
+    if hi <= intercept {
         return (1.0, intercept);
     }
     // the DS text may round the slope down: widen it until the top fits
@@ -194,4 +194,86 @@ pub fn resampled_spect(
         PrimitiveValue::U16(stored.into()),
     ));
     to_part10(o)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_support::{read, text};
+    use super::*;
+    use crate::imaging::{load_dicom_bytes, Geometry, LoadOptions};
+    use nalgebra::{Matrix3, Rotation3};
+
+    fn study() -> ResultStudy {
+        ResultStudy::new(
+            None,
+            None,
+            "test",
+            "0.0.0",
+            time::OffsetDateTime::UNIX_EPOCH,
+        )
+    }
+
+    #[test]
+    fn rescale_keeps_every_value_within_half_a_step() {
+        let values: Vec<f32> = (0..5000)
+            .map(|n| ((n * 7919) % 10007) as f32 * 0.37 - 55.5)
+            .collect();
+        let (slope, intercept) = rescale(&values);
+        for &v in &values {
+            let stored = ((v as f64 - intercept) / slope).round();
+            assert!((0.0..=NM_MAX_STORED).contains(&stored), "{stored}");
+            assert!((stored * slope + intercept - v as f64).abs() <= slope / 2.0 + 1e-9);
+        }
+        // a volume of one value at or below zero is stored as zeros over it
+        assert_eq!(rescale(&[0.0, 0.0]), (1.0, 0.0));
+        assert_eq!(rescale(&[-2.0, -2.0]), (1.0, -2.0));
+    }
+
+    /// The NM object read back by cardiofuse's own NM reader is the volume,
+    /// voxel for voxel at the same LPS points, for a left-handed grid (frames
+    /// reversed) and an oblique one.
+    #[test]
+    fn resampled_spect_reloads_at_the_same_points() {
+        let left = Geometry::new(
+            [7, 6, 5],
+            [2.0, 2.5, 3.0],
+            [10.0, -20.0, 30.0],
+            Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, 1.0, -1.0)),
+        )
+        .unwrap();
+        let oblique = Geometry::new(
+            [6, 5, 4],
+            [1.5, 1.5, 2.0],
+            [-3.0, 4.0, -50.0],
+            *Rotation3::from_euler_angles(0.3, -0.2, 0.5).matrix(),
+        )
+        .unwrap();
+        for g in [left, oblique] {
+            let data: Vec<f32> = (0..g.voxel_count())
+                .map(|n| (n as f32 * 13.7) % 400.0 - 20.0)
+                .collect();
+            let v = Volume::new(g, data).unwrap();
+            let bytes = resampled_spect(&study(), &v).unwrap();
+            let obj = read(&bytes);
+            assert_eq!(text(&obj, tags::MODALITY), "NM");
+            let slope: f64 = text(&obj, tags::RESCALE_SLOPE).parse().unwrap();
+            let back = load_dicom_bytes(&[&bytes], &LoadOptions::default())
+                .unwrap()
+                .volume;
+            let to_v = v.geometry.world_to_index() * back.geometry.index_to_world();
+            let [nx, ny, nz] = back.geometry.dims;
+            for k in 0..nz {
+                for j in 0..ny {
+                    for i in 0..nx {
+                        let q = to_v.transform_point(&Point3::new(i as f64, j as f64, k as f64));
+                        let r = q.map(|c| c.round());
+                        assert!((q - r).norm() < 1e-3, "{q}");
+                        let a = *back.at(i, j, k) as f64;
+                        let b = *v.at(r.x as usize, r.y as usize, r.z as usize) as f64;
+                        assert!((a - b).abs() <= slope / 2.0 + 1e-4, "{a} vs {b}");
+                    }
+                }
+            }
+        }
+    }
 }
