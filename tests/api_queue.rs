@@ -220,8 +220,8 @@ async fn job_survives_server_restart() {
     assert_eq!(job["attempts"], 2);
     let (s, list) = app.get_json(&format!("/v1/jobs/{id}/artifacts")).await;
     assert_eq!(s, 200);
-    // a scanner job's 7 artifacts (docs/jobs.md, "One job path")
-    assert_eq!(list["items"].as_array().unwrap().len(), 7);
+    // a scanner job's 11 artifacts, 4 of them DICOM (docs/jobs.md, "One job path")
+    assert_eq!(list["items"].as_array().unwrap().len(), 11);
     let events = app
         .client
         .get(app.url(&format!("/v1/jobs/{id}/events")))
