@@ -100,7 +100,7 @@ STATE="$(poll "$LOCATION")"
 echo "e2e: job $JOB succeeded"
 
 curl -fsS "$BASE/v1/jobs/$JOB/artifacts" >"$WORK/artifacts.json"
-[ "$(jq '.items | length' "$WORK/artifacts.json")" -eq 7 ] || fail "expected 7 artifacts"
+[ "$(jq '.items | length' "$WORK/artifacts.json")" -eq 11 ] || fail "expected 11 artifacts (4 DICOM)"
 jq -c '.items[]' "$WORK/artifacts.json" | while read -r a; do
   name="$(jq -r .name <<<"$a")"; want="$(jq -r .sha256 <<<"$a")"
   curl -fsS -D "$WORK/$name.headers" -o "$WORK/$name" "$BASE$(jq -r .href <<<"$a")" || fail "download $name"
@@ -139,9 +139,12 @@ curl -fsS "$BASE/v1/jobs/$AUTO" >"$WORK/auto_job.json"
 jq -e '[.metrics[] | select(.name == "registration.truth_ae" and .value < 15)] | length == 1' "$WORK/auto_job.json" >/dev/null \
   || fail "automatic job: apex angle against the truth missing or above 15 degrees: $(jq -c .metrics "$WORK/auto_job.json")"
 mkdir -p "$WORK/auto"
-for name in spect_on_cta.nii.gz displacement.nii.gz transform.tfm report.html report.json polar_map.png; do
+for name in spect_on_cta.nii.gz displacement.nii.gz transform.tfm report.html report.json polar_map.png polar_map.dcm; do
   curl -fsS -o "$WORK/auto/$name" "$BASE/v1/jobs/$AUTO/artifacts/$name" || fail "download $name of the automatic job"
 done
+if command -v dciodvfy >/dev/null 2>&1; then
+  ! dciodvfy "$WORK/auto/polar_map.dcm" 2>&1 | grep -q '^Error' || fail "polar_map.dcm fails dciodvfy"
+fi
 "$PY" - "$WORK" <<'PYEOF' || fail "automatic job outputs do not open with the CTA geometry"
 import sys, numpy as np, nibabel as nib
 w = sys.argv[1]
