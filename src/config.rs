@@ -1,6 +1,8 @@
 //! Typed service settings: every knob is a `serve` flag and a `CARDIOFUSE_*`
 //! environment variable, with one doc comment per limit saying what it bounds.
 
+pub mod pacs;
+
 use clap::{Args, ValueEnum};
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -123,6 +125,12 @@ pub struct Config {
     /// Log line format.
     #[arg(long, env = "CARDIOFUSE_LOG_FORMAT", value_enum, default_value_t = LogFormat::Pretty)]
     pub log_format: LogFormat,
+
+    /// A DICOMweb server to pull studies from: `NAME=URL [profile=orthanc|dcm4chee]
+    /// [auth=basic|bearer user=U secret-file=PATH|secret-env=VAR] [timeout-ms=N]
+    /// [retries=N]` (repeatable; `;`-separated in the environment; docs/pacs.md).
+    #[arg(long = "pacs", env = "CARDIOFUSE_PACS", value_delimiter = ';')]
+    pub pacs: Vec<String>,
 }
 
 /// A setting combination that cannot work; the message names the flags.
@@ -196,6 +204,14 @@ impl Config {
         }
     }
 
+    /// The `--pacs` servers, secrets read.
+    ///
+    /// # Errors
+    /// [`ConfigError`] naming the `--pacs` value and option to change.
+    pub fn pacs_endpoints(&self) -> Result<Vec<pacs::PacsEndpoint>, ConfigError> {
+        pacs::parse_endpoints(&self.pacs).map_err(|e| ConfigError(e.to_string()))
+    }
+
     /// Checks the combinations clap cannot.
     ///
     /// # Errors
@@ -216,6 +232,7 @@ impl Config {
         if self.max_upload_files == 0 {
             return Err(ConfigError("--max-upload-files must be at least 1".into()));
         }
+        self.pacs_endpoints()?;
         Ok(())
     }
 }

@@ -15,7 +15,10 @@ pub mod options;
 pub mod resample;
 pub mod study;
 
-pub use dicom::{decode_dicom_frames, load_dicom_bytes, load_dicom_zip_bytes, DicomFrames};
+pub use dicom::{
+    decode_dicom_frames, identify_dicom, load_dicom_bytes, load_dicom_zip_bytes, DicomFrames,
+    DicomIdentity,
+};
 pub use error::{ErrorClass, ImagingError, SeriesSummary};
 pub use geometry::{Geometry, GeometryError, Volume};
 pub use nifti::{read_nifti, read_nifti_bytes, write_nifti_gz, write_nifti_labels_gz};

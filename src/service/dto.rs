@@ -96,6 +96,119 @@ pub struct Study {
     pub volume: VolumeInfo,
     /// RFC 3339.
     pub created_at: String,
+    /// Always `ready` here: decoded, validated, usable by jobs.
+    pub state: StudyState,
+    /// The PACS series it was pulled from, for a pulled study.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<PacsSource>,
+}
+
+/// Where a study stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum StudyState {
+    /// Being retrieved from a PACS and decoded.
+    Importing,
+    /// Stored and usable by jobs.
+    Ready,
+    /// The import stopped; `problem` says why. Nothing of it was kept.
+    Failed,
+}
+
+/// A PACS series (in a pull request and on the study pulled from it).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PacsSource {
+    /// A configured server name (`--pacs NAME=URL`).
+    pub pacs: String,
+    /// StudyInstanceUID on that server.
+    pub study_instance_uid: String,
+    /// SeriesInstanceUID; optional in a request (the one series of the
+    /// requested modality is picked), always given on a study.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub series_instance_uid: Option<String>,
+}
+
+/// `POST /v1/studies` with `Content-Type: application/json`: pull a series from a PACS.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PullStudy {
+    /// The PACS series.
+    pub source: PacsSource,
+    /// `CT` (the CTA) or `NM` (the SPECT).
+    pub modality: Modality,
+}
+
+/// A study that is not (yet) stored: importing from a PACS, or failed.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct PendingStudy {
+    /// Study id (UUIDv7); the stored study keeps it.
+    pub id: Uuid,
+    /// `CT` or `NM`.
+    pub modality: Modality,
+    /// `importing` or `failed`.
+    pub state: StudyState,
+    /// The PACS series.
+    pub source: PacsSource,
+    /// Retrieval attempts made so far.
+    pub attempts: u32,
+    /// Why it failed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub problem: Option<Problem>,
+    /// RFC 3339.
+    pub created_at: String,
+}
+
+/// A study resource: stored (`state` `ready`) or pending (`importing`, `failed`).
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum StudyResource {
+    /// Stored.
+    Ready(Study),
+    /// Importing or failed.
+    Pending(PendingStudy),
+}
+
+impl StudyResource {
+    /// The id.
+    pub fn id(&self) -> Uuid {
+        match self {
+            StudyResource::Ready(s) => s.id,
+            StudyResource::Pending(p) => p.id,
+        }
+    }
+}
+
+impl From<crate::store::pacs::ImportRecord> for PacsSource {
+    fn from(r: crate::store::pacs::ImportRecord) -> Self {
+        PacsSource {
+            pacs: r.pacs,
+            study_instance_uid: r.study_instance_uid,
+            series_instance_uid: Some(r.series_instance_uid),
+        }
+    }
+}
+
+impl From<crate::store::pacs::ImportRecord> for PendingStudy {
+    fn from(r: crate::store::pacs::ImportRecord) -> Self {
+        use crate::store::pacs::ImportState;
+        PendingStudy {
+            id: r.id,
+            modality: r.modality,
+            state: match r.state {
+                ImportState::Importing => StudyState::Importing,
+                ImportState::Ready => StudyState::Ready,
+                ImportState::Failed => StudyState::Failed,
+            },
+            attempts: r.attempts,
+            problem: r
+                .error
+                .clone()
+                .and_then(|e| serde_json::from_value::<Problem>(e).ok()),
+            created_at: rfc3339(r.created_at),
+            source: r.into(),
+        }
+    }
 }
 
 impl From<StudyRecord> for Study {
@@ -116,6 +229,8 @@ impl From<StudyRecord> for Study {
                 href: format!("/v1/studies/{}/volume", s.id),
             },
             created_at: rfc3339(s.created_at),
+            state: StudyState::Ready,
+            source: None,
         }
     }
 }

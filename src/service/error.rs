@@ -102,6 +102,17 @@ impl AppError {
         )
     }
 
+    /// 502 for an upstream server (a PACS) that failed; `detail` names the
+    /// server and what it did (no secrets, no patient data).
+    pub fn bad_gateway(detail: impl Into<String>) -> Self {
+        Self::client(
+            StatusCode::BAD_GATEWAY,
+            "pacs-unavailable",
+            "PACS unavailable",
+            detail,
+        )
+    }
+
     /// 500 with an opaque body; `cause` goes to the log.
     pub fn internal(cause: impl std::fmt::Display) -> Self {
         AppError {
@@ -126,6 +137,7 @@ impl AppError {
             status: self.status.as_u16(),
             detail: if self.status.is_server_error()
                 && self.status != StatusCode::SERVICE_UNAVAILABLE
+                && self.status != StatusCode::BAD_GATEWAY
             {
                 Some("an internal error occurred; it has been logged with this request's x-request-id".into())
             } else {
@@ -205,6 +217,21 @@ impl From<JsonRejection> for AppError {
                 "Invalid request body",
                 r.body_text(),
             )
+        }
+    }
+}
+
+impl From<axum::extract::multipart::MultipartRejection> for AppError {
+    fn from(r: axum::extract::multipart::MultipartRejection) -> Self {
+        if r.status() == StatusCode::UNSUPPORTED_MEDIA_TYPE {
+            AppError::client(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported-media-type",
+                "Unsupported media type",
+                "POST /v1/studies takes multipart/form-data (an upload) or application/json (a PACS pull)",
+            )
+        } else {
+            AppError::bad_request(r.body_text())
         }
     }
 }

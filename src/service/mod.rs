@@ -6,12 +6,14 @@
 //! accepting, lets running jobs finish for the grace period, releases the
 //! rest to the queue and closes the database.
 
+pub mod dicomweb;
 pub mod dto;
 pub mod error;
 pub mod files;
 pub mod health;
 pub mod jobs;
 pub mod openapi;
+pub mod pull;
 pub mod studies;
 
 use crate::config::Config;
@@ -49,6 +51,8 @@ pub struct AppState {
     /// The segmentation models, when this application loaded them (`None`
     /// with a custom job runner: the runner decides).
     pub models: Option<Arc<SegmentationModels>>,
+    /// The configured PACS (`--pacs`).
+    pub pacs: Arc<dicomweb::client::PacsRegistry>,
 }
 
 /// Why the application could not start.
@@ -126,6 +130,9 @@ impl Application {
         models: Option<Arc<SegmentationModels>>,
     ) -> Result<Self, BuildError> {
         config.validate()?;
+        let pacs = dicomweb::client::PacsRegistry::new(config.pacs_endpoints()?).map_err(|e| {
+            crate::config::ConfigError(format!("--pacs: cannot build the HTTP client: {e}"))
+        })?;
         let store = Store::open(&config.data_dir, &config.database_path()).await?;
         sweep_orphans(&store).await?;
         let config = Arc::new(config);
@@ -156,6 +163,7 @@ impl Application {
             metrics,
             shutdown: CancellationToken::new(),
             models,
+            pacs: Arc::new(pacs),
         };
         let router = router(state.clone());
         tracing::info!(port, data_dir = %state.config.data_dir.display(), "cardiofuse built");
@@ -291,6 +299,20 @@ async fn sweep_orphans(store: &Store) -> Result<(), StoreError> {
     })
     .await
     .map_err(|e| StoreError::Io(std::io::Error::other(e)))??;
+    // a pull under way when the process stopped lost its staged files above
+    let problem = serde_json::json!({
+        "type": "urn:cardiofuse:problem:interrupted",
+        "title": "Import interrupted",
+        "status": 503,
+        "detail": "the server stopped while this study was importing; POST the pull again",
+    });
+    let n = store.fail_interrupted_imports(&problem).await?;
+    if n > 0 {
+        tracing::warn!(
+            imports = n,
+            "marked imports interrupted by a restart as failed"
+        );
+    }
     Ok(())
 }
 

@@ -3,7 +3,7 @@
 //! `cardiofuse openapi` writes [`document`] to `openapi/openapi.json`; a test
 //! fails when the committed file differs, so the document cannot drift.
 
-use super::{health, jobs, studies, AppState};
+use super::{dicomweb, health, jobs, studies, AppState};
 use axum::extract::DefaultBodyLimit;
 use std::convert::Infallible;
 use tower_http::limit::RequestBodyLimitLayer;
@@ -29,6 +29,7 @@ patient LPS in millimetres; every error is application/problem+json.",
         (name = "jobs", description = "Fusion jobs: submit, follow, cancel"),
         (name = "artifacts", description = "Results of succeeded jobs"),
         (name = "operations", description = "Health, readiness and metrics"),
+        (name = "dicomweb", description = "DICOMweb peer: STOW-RS to push instances, QIDO-RS over what cardiofuse holds"),
     )
 )]
 struct ApiDoc;
@@ -41,6 +42,13 @@ pub fn api_router(upload_limit: usize) -> OpenApiRouter<AppState> {
         .layer::<_, Infallible>(RequestBodyLimitLayer::new(upload_limit));
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .routes((schemas, paths, upload))
+        .routes(limited(
+            routes!(dicomweb::server::stow, dicomweb::server::qido_studies),
+            upload_limit,
+        ))
+        .routes(limited(routes!(dicomweb::server::stow_study), upload_limit))
+        .routes(routes!(dicomweb::server::qido_series))
+        .routes(routes!(dicomweb::server::qido_instances))
         .routes(routes!(studies::list_studies))
         .routes(routes!(studies::get_study, studies::delete_study))
         .routes(routes!(studies::get_study_volume))
@@ -54,6 +62,24 @@ pub fn api_router(upload_limit: usize) -> OpenApiRouter<AppState> {
         .routes(routes!(health::healthz))
         .routes(routes!(health::readyz))
         .routes(routes!(health::metrics))
+}
+
+type Routes = (
+    Vec<(
+        String,
+        utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>,
+    )>,
+    utoipa::openapi::path::Paths,
+    axum::routing::MethodRouter<AppState>,
+);
+
+/// Gives routes that take an upload-sized body the upload's limit.
+fn limited(routes: Routes, upload_limit: usize) -> Routes {
+    let (schemas, paths, router) = routes;
+    let router = router
+        .layer::<_, Infallible>(DefaultBodyLimit::disable())
+        .layer::<_, Infallible>(RequestBodyLimitLayer::new(upload_limit));
+    (schemas, paths, router)
 }
 
 /// The OpenAPI document of this build.

@@ -1,12 +1,16 @@
 //! `/v1/studies`: upload (streamed multipart), read, list, delete, volume download.
 
-use super::dto::{page_limit, parse_cursor, Page, PageQuery, Study, StudyUpload};
+use super::dto::{
+    page_limit, parse_cursor, Page, PageQuery, PendingStudy, PullStudy, Study, StudyResource,
+    StudyUpload,
+};
 use super::error::{AppError, Problem};
 use super::files::serve_file;
 use super::AppState;
 use crate::imaging::{self, LoadOptions, StudyFormat};
 use crate::store::blobs::{fsync_dir, sha256_file, StagedFile, STUDY_VOLUME};
 use crate::store::clock::now_ms;
+use crate::store::pacs::InstanceRecord;
 use crate::store::studies::{DeleteStudy, Modality, StudyRecord};
 use axum::extract::{Multipart, Path, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -170,9 +174,14 @@ fn format_name(f: StudyFormat) -> String {
     post,
     path = "/v1/studies",
     tag = "studies",
-    request_body(content = StudyUpload, content_type = "multipart/form-data"),
+    request_body(content(
+        (StudyUpload = "multipart/form-data"),
+        (PullStudy = "application/json"),
+    )),
     responses(
         (status = 201, description = "Stored", body = Study, headers(("Location" = String, description = "The study's URL"))),
+        (status = 202, description = "A PACS pull accepted: the study is `importing`; poll it", body = PendingStudy, headers(("Location" = String, description = "The study's URL"))),
+        (status = 502, description = "The PACS cannot be queried", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Larger than a configured limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not a supported format", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Header inconsistent with the data, bad geometry, wrong modality", body = Problem, content_type = "application/problem+json"),
@@ -180,8 +189,37 @@ fn format_name(f: StudyFormat) -> String {
 )]
 pub async fn upload_study(
     State(state): State<AppState>,
-    mut multipart: Multipart,
+    request: axum::extract::Request,
 ) -> Result<Response, AppError> {
+    let is_json = request
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|ct| {
+            ct.split(';')
+                .next()
+                .is_some_and(|e| e.trim().eq_ignore_ascii_case("application/json"))
+        });
+    if is_json {
+        let body = axum::body::to_bytes(request.into_body(), state.config.max_json_bytes)
+            .await
+            .map_err(|_| {
+                AppError::client(
+                    StatusCode::PAYLOAD_TOO_LARGE,
+                    "too-large",
+                    "Too large",
+                    format!(
+                        "a pull request body is at most {} bytes",
+                        state.config.max_json_bytes
+                    ),
+                )
+            })?;
+        return super::pull::pull_study(state, body).await;
+    }
+    let mut multipart = {
+        use axum::extract::FromRequest;
+        Multipart::from_request(request, &state).await?
+    };
     let id = Uuid::now_v7();
     let layout = state.store.layout().clone();
     let staging = layout.tmp_dir().join(format!("study-{id}"));
@@ -207,18 +245,11 @@ pub async fn upload_study(
         ));
     }
 
-    let options = LoadOptions {
-        max_voxels: state.config.max_voxels,
-        max_decompressed_bytes: state.config.max_decompressed_bytes,
-        series_uid: parts.series_uid.clone().filter(|s| !s.trim().is_empty()),
-        keep_patient_identity: false,
-        ..LoadOptions::default()
-    };
     let file_count = parts.files.len() as u32;
     let (bytes, sha256) = (parts.bytes, parts.sha256.clone());
-    let decoded = {
+    let inputs = {
         let staging = staging.clone();
-        tokio::task::spawn_blocking(move || -> Result<Decoded, AppError> {
+        tokio::task::spawn_blocking(move || -> Result<Vec<PathBuf>, AppError> {
             let mut inputs = Vec::with_capacity(parts.files.len());
             for (i, temp) in parts.files.into_iter().enumerate() {
                 let dest = staging.join(format!("input-{i:04}"));
@@ -226,6 +257,78 @@ pub async fn upload_study(
                     .map_err(|e| AppError::internal(e.error))?;
                 inputs.push(dest);
             }
+            Ok(inputs)
+        })
+        .await
+        .map_err(AppError::internal)??
+    };
+    cleanup.disarm();
+    let record = ingest_staged(
+        &state,
+        Ingest {
+            id,
+            staging,
+            inputs,
+            modality,
+            series_uid: parts.series_uid.clone().filter(|s| !s.trim().is_empty()),
+            bytes,
+            sha256,
+            instances: Vec::new(),
+            import_attempts: None,
+        },
+    )
+    .await?;
+    tracing::info!(study = %id, modality = modality.as_str(), files = file_count, bytes, dims = ?record.dims, "study stored");
+    let location = format!("/v1/studies/{id}");
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        Json(Study::from(record)),
+    )
+        .into_response())
+}
+
+/// Staged inputs ready for [`ingest_staged`].
+pub(crate) struct Ingest {
+    /// The study id.
+    pub id: Uuid,
+    /// The staging directory holding `inputs` (removed on failure).
+    pub staging: PathBuf,
+    /// The staged files.
+    pub inputs: Vec<PathBuf>,
+    /// Declared modality (checked against the DICOM header).
+    pub modality: Modality,
+    /// Series to load when the inputs hold several.
+    pub series_uid: Option<String>,
+    /// Bytes received.
+    pub bytes: u64,
+    /// SHA-256 of the bytes received.
+    pub sha256: String,
+    /// DICOM instances to record with the study.
+    pub instances: Vec<InstanceRecord>,
+    /// For a pull: the attempts it took (its import moves to `ready` with the row).
+    pub import_attempts: Option<u32>,
+}
+
+/// The one ingest every route shares (upload, PACS pull, STOW-RS): decodes the
+/// staged inputs with every configured limit, writes the canonical volume,
+/// moves the staging directory into place and records the study in one
+/// transaction. A failure leaves no file and no row.
+pub(crate) async fn ingest_staged(state: &AppState, job: Ingest) -> Result<StudyRecord, AppError> {
+    let mut cleanup = RemoveOnDrop(Some(job.staging.clone()));
+    let options = LoadOptions {
+        max_voxels: state.config.max_voxels,
+        max_decompressed_bytes: state.config.max_decompressed_bytes,
+        series_uid: job.series_uid.clone(),
+        keep_patient_identity: false,
+        ..LoadOptions::default()
+    };
+    let file_count = job.inputs.len() as u32;
+    let decoded = {
+        let staging = job.staging.clone();
+        let inputs = job.inputs.clone();
+        let modality = job.modality;
+        tokio::task::spawn_blocking(move || -> Result<Decoded, AppError> {
             let decoded = decode(&staging, &inputs, modality, &options)?;
             fsync_dir(&staging).map_err(AppError::internal)?;
             Ok(decoded)
@@ -234,9 +337,10 @@ pub async fn upload_study(
         .map_err(AppError::internal)??
     };
 
-    let final_dir = layout.study_dir(id);
+    let layout = state.store.layout().clone();
+    let final_dir = layout.study_dir(job.id);
     {
-        let (from, to, parent) = (staging.clone(), final_dir.clone(), layout.studies_dir());
+        let (from, to, parent) = (job.staging.clone(), final_dir.clone(), layout.studies_dir());
         tokio::task::spawn_blocking(move || {
             std::fs::rename(&from, &to)?;
             fsync_dir(&parent)
@@ -248,8 +352,8 @@ pub async fn upload_study(
     cleanup.retarget(final_dir);
 
     let record = StudyRecord {
-        id,
-        modality,
+        id: job.id,
+        modality: job.modality,
         format: format_name(decoded.format),
         dims: decoded.geometry.dims,
         spacing: decoded.geometry.spacing,
@@ -258,22 +362,18 @@ pub async fn upload_study(
             std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
         },
         file_count,
-        bytes,
-        sha256,
+        bytes: job.bytes,
+        sha256: job.sha256,
         volume_bytes: decoded.volume_bytes,
         volume_sha256: decoded.volume_sha256,
         created_at: now_ms(),
     };
-    state.store.insert_study(&record).await?;
+    state
+        .store
+        .insert_study_with_instances(&record, &job.instances, job.import_attempts)
+        .await?;
     cleanup.disarm();
-    tracing::info!(study = %id, modality = modality.as_str(), files = file_count, bytes, dims = ?record.dims, "study stored");
-    let location = format!("/v1/studies/{id}");
-    Ok((
-        StatusCode::CREATED,
-        [(header::LOCATION, location)],
-        Json(Study::from(record)),
-    )
-        .into_response())
+    Ok(record)
 }
 
 /// Parses a path id; anything that is not a UUID names no resource (404).
@@ -288,21 +388,32 @@ pub fn parse_id(what: &str, raw: &str) -> Result<Uuid, AppError> {
     tag = "studies",
     params(("id" = String, Path, description = "Study id")),
     responses(
-        (status = 200, body = Study),
+        (status = 200, description = "A stored study (`state` ready) or an import (`importing`, `failed` with `problem`)", body = StudyResource),
         (status = 404, body = Problem, content_type = "application/problem+json"),
     )
 )]
 pub async fn get_study(
     State(state): State<AppState>,
     Path(raw): Path<String>,
-) -> Result<Json<Study>, AppError> {
+) -> Result<Json<StudyResource>, AppError> {
     let id = parse_id("study", &raw)?;
-    let s = state
+    if let Some(s) = state.store.get_study(id).await? {
+        return Ok(Json(StudyResource::Ready(with_source(&state, s).await?)));
+    }
+    let pending = state
         .store
-        .get_study(id)
+        .get_import(id)
         .await?
         .ok_or_else(|| AppError::not_found("study", &raw))?;
-    Ok(Json(s.into()))
+    Ok(Json(StudyResource::Pending(pending.into())))
+}
+
+/// A stored study's DTO, with its PACS source when it was pulled.
+async fn with_source(state: &AppState, s: StudyRecord) -> Result<Study, AppError> {
+    let import = state.store.get_import(s.id).await?;
+    let mut dto = Study::from(s);
+    dto.source = import.map(Into::into);
+    Ok(dto)
 }
 
 /// List studies, newest first.
@@ -312,26 +423,35 @@ pub async fn get_study(
     tag = "studies",
     params(PageQuery),
     responses(
-        (status = 200, body = Page<Study>),
+        (status = 200, description = "Stored studies and pending imports, newest first", body = Page<StudyResource>),
         (status = 400, body = Problem, content_type = "application/problem+json"),
     )
 )]
 pub async fn list_studies(
     State(state): State<AppState>,
     query: Result<Query<PageQuery>, axum::extract::rejection::QueryRejection>,
-) -> Result<Json<Page<Study>>, AppError> {
+) -> Result<Json<Page<StudyResource>>, AppError> {
     let Query(q) = query?;
     let limit = page_limit(q.limit)?;
     let before = parse_cursor(q.cursor.as_deref())?;
-    let mut rows = state.store.list_studies(before, limit + 1).await?;
-    let next_cursor = (rows.len() > limit as usize).then(|| {
-        rows.truncate(limit as usize);
-        rows.last().map(|s| s.id.to_string()).unwrap_or_default()
+    let stored = state.store.list_studies(before, limit + 1).await?;
+    let pending = state.store.list_pending_imports(before, limit + 1).await?;
+    let mut items = Vec::with_capacity(stored.len() + pending.len());
+    for s in stored {
+        items.push(StudyResource::Ready(with_source(&state, s).await?));
+    }
+    items.extend(
+        pending
+            .into_iter()
+            .map(|p| StudyResource::Pending(p.into())),
+    );
+    // both are UUIDv7 ids from one sequence: merge newest first
+    items.sort_by_key(|r| std::cmp::Reverse(r.id()));
+    let next_cursor = (items.len() > limit as usize).then(|| {
+        items.truncate(limit as usize);
+        items.last().map(|s| s.id().to_string()).unwrap_or_default()
     });
-    Ok(Json(Page {
-        items: rows.into_iter().map(Study::from).collect(),
-        next_cursor,
-    }))
+    Ok(Json(Page { items, next_cursor }))
 }
 
 /// Delete a study and its files (409 while a queued or running job uses it).
@@ -352,7 +472,15 @@ pub async fn delete_study(
 ) -> Result<StatusCode, AppError> {
     let id = parse_id("study", &raw)?;
     match state.store.delete_study(id).await? {
-        DeleteStudy::NotFound => Err(AppError::not_found("study", &raw)),
+        DeleteStudy::NotFound if state.store.delete_failed_import(id).await? => {
+            Ok(StatusCode::NO_CONTENT)
+        }
+        DeleteStudy::NotFound => match state.store.get_import(id).await? {
+            Some(_) => Err(AppError::conflict(
+                "the study is still importing from its PACS; wait for `ready` or `failed`",
+            )),
+            None => Err(AppError::not_found("study", &raw)),
+        },
         DeleteStudy::InUse => Err(AppError::conflict(
             "a queued or running job uses this study; cancel it or wait for it to finish",
         )),

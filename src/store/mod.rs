@@ -10,6 +10,7 @@ pub mod artifacts;
 pub mod blobs;
 pub mod clock;
 pub mod jobs;
+pub mod pacs;
 pub mod studies;
 
 use sqlx::sqlite::{

@@ -101,6 +101,32 @@ impl TryFrom<StudyRow> for StudyRecord {
     }
 }
 
+/// Inserts one study row inside a caller's transaction.
+pub(crate) async fn insert_study_row(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    s: &StudyRecord,
+) -> Result<(), StoreError> {
+    sqlx::query(
+            "INSERT INTO studies (id, modality, format, dims, spacing, index_to_lps, file_count, bytes, sha256, volume_bytes, volume_sha256, created_at)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
+        )
+        .bind(s.id.to_string())
+        .bind(s.modality.as_str())
+        .bind(&s.format)
+        .bind(serde_json::to_string(&s.dims).unwrap_or_default())
+        .bind(serde_json::to_string(&s.spacing).unwrap_or_default())
+        .bind(serde_json::to_string(&s.index_to_lps).unwrap_or_default())
+        .bind(s.file_count as i64)
+        .bind(s.bytes as i64)
+        .bind(&s.sha256)
+        .bind(s.volume_bytes as i64)
+        .bind(&s.volume_sha256)
+        .bind(s.created_at)
+        .execute(&mut **tx)
+        .await?;
+    Ok(())
+}
+
 /// Outcome of [`Store::delete_study`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DeleteStudy {
@@ -119,24 +145,7 @@ impl Store {
     /// [`StoreError::Database`].
     pub async fn insert_study(&self, s: &StudyRecord) -> Result<(), StoreError> {
         let mut tx = self.writer().begin_with("BEGIN IMMEDIATE").await?;
-        sqlx::query(
-            "INSERT INTO studies (id, modality, format, dims, spacing, index_to_lps, file_count, bytes, sha256, volume_bytes, volume_sha256, created_at)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
-        )
-        .bind(s.id.to_string())
-        .bind(s.modality.as_str())
-        .bind(&s.format)
-        .bind(serde_json::to_string(&s.dims).unwrap_or_default())
-        .bind(serde_json::to_string(&s.spacing).unwrap_or_default())
-        .bind(serde_json::to_string(&s.index_to_lps).unwrap_or_default())
-        .bind(s.file_count as i64)
-        .bind(s.bytes as i64)
-        .bind(&s.sha256)
-        .bind(s.volume_bytes as i64)
-        .bind(&s.volume_sha256)
-        .bind(s.created_at)
-        .execute(&mut *tx)
-        .await?;
+        insert_study_row(&mut tx, s).await?;
         tx.commit().await?;
         Ok(())
     }

@@ -140,6 +140,73 @@ pub(crate) fn load_files(
     })
 }
 
+/// The identifying attributes of one DICOM object: what a STOW-RS response
+/// references and QIDO-RS lists.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DicomIdentity {
+    /// SOPClassUID (0008,0016).
+    pub sop_class_uid: String,
+    /// SOPInstanceUID (0008,0018).
+    pub sop_instance_uid: String,
+    /// StudyInstanceUID (0020,000D).
+    pub study_instance_uid: String,
+    /// SeriesInstanceUID (0020,000E).
+    pub series_instance_uid: String,
+    /// Modality (0008,0060), when present.
+    pub modality: Option<String>,
+    /// InstanceNumber (0020,0013), when present and numeric.
+    pub instance_number: Option<i64>,
+    /// NumberOfFrames (1 when absent).
+    pub number_of_frames: u32,
+    /// Whether the object holds PixelData.
+    pub has_pixels: bool,
+}
+
+/// Reads the identifying attributes of one DICOM Part 10 file held in
+/// memory, with the same structural checks as the ingest (hostile files fail
+/// here with [`ImagingError::Invalid`] or [`ImagingError::ParserPanic`], never
+/// a panic). The SOP class and instance UIDs are taken from the data set,
+/// falling back to the file meta group.
+///
+/// # Errors
+/// As [`crate::imaging::load_study`] for one file; a missing study, series or
+/// SOP instance UID is [`ImagingError::Invalid`].
+pub fn identify_dicom(bytes: &[u8], max_inflated: u64) -> Result<DicomIdentity, ImagingError> {
+    let object = parse::parse_file(bytes, 0, max_inflated)?;
+    let need = |tag: dicom_core::Tag, what: &str| {
+        text(&object, tag).ok_or_else(|| attributes::missing(tag, 0, what))
+    };
+    let sop_instance_uid = match text(&object, tags::SOP_INSTANCE_UID) {
+        Some(u) => u,
+        None => non_empty(object.meta().media_storage_sop_instance_uid())
+            .ok_or_else(|| attributes::missing(tags::SOP_INSTANCE_UID, 0, ""))?,
+    };
+    let sop_class_uid = match text(&object, tags::SOP_CLASS_UID) {
+        Some(u) => u,
+        None => non_empty(object.meta().media_storage_sop_class_uid())
+            .ok_or_else(|| attributes::missing(tags::SOP_CLASS_UID, 0, ""))?,
+    };
+    Ok(DicomIdentity {
+        sop_class_uid,
+        sop_instance_uid,
+        study_instance_uid: need(tags::STUDY_INSTANCE_UID, "")?,
+        series_instance_uid: need(tags::SERIES_INSTANCE_UID, "")?,
+        modality: text(&object, tags::MODALITY),
+        instance_number: text(&object, tags::INSTANCE_NUMBER)
+            .and_then(|t| t.trim().parse::<i64>().ok()),
+        number_of_frames: uint(&object, tags::NUMBER_OF_FRAMES, 0)
+            .ok()
+            .flatten()
+            .map_or(1, |f| f.max(1) as u32),
+        has_pixels: object.get(tags::PIXEL_DATA).is_some(),
+    })
+}
+
+fn non_empty(uid: &str) -> Option<String> {
+    let t = uid.trim_end_matches(['\0', ' ']).trim();
+    (!t.is_empty()).then(|| t.to_owned())
+}
+
 /// The pixel values of one DICOM object, not placed in space.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DicomFrames {
