@@ -9,3 +9,16 @@ if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -r scripts/requirements.txt
+
+# PACS integration tests (tests/pacs_orthanc.rs) run a real Orthanc with its
+# DICOMweb plugin. Debian/Ubuntu packages, installed when running as root
+# (CI); elsewhere the tests print why they skipped.
+if ! { [ -x /usr/sbin/Orthanc ] && [ -e /usr/share/orthanc/plugins/libOrthancDicomWeb.so ]; }; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    # a system Orthanc service the package may start listens on 8042; the tests use free ports
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq orthanc orthanc-dicomweb
+  else
+    echo "setup.sh: not root or no apt-get: install orthanc and orthanc-dicomweb for the PACS tests" >&2
+  fi
+fi

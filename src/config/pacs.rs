@@ -146,7 +146,10 @@ pub fn parse_endpoint(
         ));
     }
     let url = url.trim_end_matches('/');
-    if !(url.starts_with("http://") || url.starts_with("https://")) || url.len() < 9 {
+    let host = url
+        .strip_prefix("http://")
+        .or_else(|| url.strip_prefix("https://"));
+    if host.is_none_or(|h| h.is_empty() || h.starts_with('/')) {
         return Err(err(
             name,
             "the URL must start with http:// or https://".into(),
@@ -355,6 +358,7 @@ mod tests {
             "nourl",
             "=http://h",
             "p=ftp://h",
+            "p=http://",
             "p=http://h profile=conquest",
             "p=http://h auth=digest",
             "p=http://h timeout-ms=soon",
