@@ -111,6 +111,11 @@ impl Orthanc {
         o
     }
 
+    /// Orthanc's log so far (for failure messages).
+    fn log(&self) -> String {
+        std::fs::read_to_string(self._dir.path().join("orthanc.log")).unwrap_or_default()
+    }
+
     fn url(&self, path: &str) -> String {
         format!("http://127.0.0.1:{}{path}", self.port)
     }
@@ -336,7 +341,11 @@ async fn orthanc_pushes_a_study_to_cardiofuse_stow_rs_and_it_appears_complete() 
         .unwrap();
     let status = r.status();
     let text = r.text().await.unwrap();
-    assert!(status.is_success(), "Orthanc's STOW-RS push failed: {status} {text}");
+    assert!(
+        status.is_success(),
+        "Orthanc's STOW-RS push failed: {status} {text}\nOrthanc log:\n{}",
+        orthanc.log()
+    );
 
     // the study appears, complete: one cardiofuse study per series
     let (s, series) = app.get_json(&format!("/dicom-web/studies/{study}/series")).await;
@@ -416,7 +425,7 @@ async fn read_head(s: &mut TcpStream) -> Option<Vec<u8>> {
     Some(head)
 }
 
-/// The request head with `Connection: close`, so each connection carries one request.
+/// A request or response head with `Connection: close`, so each connection carries one exchange.
 fn one_shot(head: &[u8]) -> Vec<u8> {
     let text = String::from_utf8_lossy(head);
     let (top, _) = text.split_once("\r\n\r\n").unwrap();
@@ -472,7 +481,14 @@ impl Proxy {
                     let mut up = TcpStream::connect(("127.0.0.1", upstream)).await.unwrap();
                     if !is_wado {
                         up.write_all(&one_shot(&head)).await.unwrap();
-                        let _ = tokio::io::copy(&mut up, &mut client).await;
+                        // the response says `Connection: close` too, so the client never
+                        // reuses a connection this task is about to close
+                        if let Some(resp) = read_head(&mut up).await {
+                            let split = resp.windows(4).position(|w| w == b"\r\n\r\n").unwrap() + 4;
+                            let _ = client.write_all(&one_shot(&resp[..split])).await;
+                            let _ = client.write_all(&resp[split..]).await;
+                            let _ = tokio::io::copy(&mut up, &mut client).await;
+                        }
                         return;
                     }
                     count.fetch_add(1, Ordering::SeqCst);
@@ -490,9 +506,8 @@ impl Proxy {
                         Fault::Stall => {
                             up.write_all(&one_shot(&head)).await.unwrap();
                             forward_at_most(&mut up, &mut client, 2000).await;
-                            // hold the connection open, silent, until the client gives up
-                            let mut sink = [0u8; 16];
-                            let _ = client.read(&mut sink).await;
+                            // hold the connection open, silent, past the client's read timeout
+                            tokio::time::sleep(Duration::from_secs(30)).await;
                         }
                     }
                 });

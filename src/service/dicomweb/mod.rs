@@ -49,7 +49,8 @@ pub fn related_boundary(content_type: &str) -> Option<(String, Option<String>)> 
         };
         let v = v.trim().trim_matches('"').to_owned();
         match k.trim().to_ascii_lowercase().as_str() {
-            "boundary" if !v.is_empty() && v.len() <= 70 => boundary = Some(v),
+            // RFC 2046 allows 70 characters; Orthanc sends 73: be liberal, but bounded
+            "boundary" if !v.is_empty() && v.len() <= 200 => boundary = Some(v),
             "type" => kind = Some(v),
             _ => {}
         }
@@ -277,6 +278,9 @@ mod tests {
             related_boundary("Multipart/Related;boundary=xyz"),
             Some(("xyz".into(), None))
         );
+        // Orthanc 1.10's DICOMweb plugin sends a 73-character boundary (RFC 2046 says 70)
+        let orthanc = format!("multipart/related; type=\"application/dicom\"; boundary={}", "a".repeat(73));
+        assert_eq!(related_boundary(&orthanc).unwrap().0.len(), 73);
         assert_eq!(related_boundary("multipart/form-data; boundary=x"), None);
         assert_eq!(related_boundary("multipart/related; type=x"), None);
     }
