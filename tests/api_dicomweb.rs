@@ -14,10 +14,21 @@ fn phantom_ct(seed: u64) -> (tempfile::TempDir, Vec<PathBuf>, PathBuf) {
     let out = Command::new(env!("CARGO_BIN_EXE_cardiofuse"))
         .args(["phantom", "--out"])
         .arg(dir.path())
-        .args(["--seed", &seed.to_string(), "--preset", "small", "--format", "dicom"])
+        .args([
+            "--seed",
+            &seed.to_string(),
+            "--preset",
+            "small",
+            "--format",
+            "dicom",
+        ])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let mut ct: Vec<PathBuf> = std::fs::read_dir(dir.path().join("dicom/cta"))
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -70,7 +81,8 @@ async fn stow_with_hostile_parts_fails_those_instances_only() {
     let (_keep, ct, nm) = phantom_ct(4111);
     let dir = tempfile::tempdir().unwrap();
     let app = TestApp::start_in(dir.path(), |_| {}).await;
-    let mut parts: Vec<(&str, Vec<u8>)> = ct.iter().map(|p| ("application/dicom", read(p))).collect();
+    let mut parts: Vec<(&str, Vec<u8>)> =
+        ct.iter().map(|p| ("application/dicom", read(p))).collect();
     // garbage, a DICOM file cut short, a part that is not DICOM
     parts.push(("application/dicom", b"not a dicom file at all".to_vec()));
     let whole = read(&ct[0]);
@@ -93,7 +105,10 @@ async fn stow_with_hostile_parts_fails_those_instances_only() {
         assert_eq!(f["00081197"]["Value"][0], 0xC000, "cannot understand: {f}");
     }
     for r in &referenced {
-        assert!(r["00081190"]["Value"][0].as_str().unwrap().contains("/v1/studies/"));
+        assert!(r["00081190"]["Value"][0]
+            .as_str()
+            .unwrap()
+            .contains("/v1/studies/"));
     }
     let (_, list) = app.get_json("/v1/studies").await;
     let items = list["items"].as_array().unwrap();
@@ -112,7 +127,9 @@ async fn stow_with_hostile_parts_fails_those_instances_only() {
         .collect();
     assert!(modalities.contains(&"CT") && modalities.contains(&"NM"));
     let uid = studies[0]["0020000D"]["Value"][0].as_str().unwrap();
-    let (_, series) = app.get_json(&format!("/dicom-web/studies/{uid}/series")).await;
+    let (_, series) = app
+        .get_json(&format!("/dicom-web/studies/{uid}/series"))
+        .await;
     assert_eq!(series.as_array().unwrap().len(), 2);
     let (s, bad) = app.get_json("/dicom-web/studies/not-a-uid/series").await;
     assert_eq!(s, 400, "{bad}");
@@ -201,7 +218,13 @@ async fn pull_without_a_configured_pacs_is_422_naming_the_flag() {
         serde_json::json!({"source": {"pacs": "main", "study_instance_uid": "1.2.3"}, "modality": "CT", "extra": 1}),
         serde_json::json!({"source": {"pacs": "main", "study_instance_uid": "1.2.3"}, "modality": "MR"}),
     ] {
-        let r = app.client.post(app.url("/v1/studies")).json(&body).send().await.unwrap();
+        let r = app
+            .client
+            .post(app.url("/v1/studies"))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
         assert_eq!(r.status().as_u16(), 422, "{body}");
     }
     app.stop().await;

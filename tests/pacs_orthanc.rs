@@ -147,10 +147,21 @@ fn phantom_dicom(seed: u64) -> PhantomDicom {
     let out = Command::new(env!("CARGO_BIN_EXE_cardiofuse"))
         .args(["phantom", "--out"])
         .arg(dir.path())
-        .args(["--seed", &seed.to_string(), "--preset", "small", "--format", "dicom"])
+        .args([
+            "--seed",
+            &seed.to_string(),
+            "--preset",
+            "small",
+            "--format",
+            "dicom",
+        ])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let mut ct: Vec<PathBuf> = std::fs::read_dir(dir.path().join("dicom/cta"))
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -158,11 +169,7 @@ fn phantom_dicom(seed: u64) -> PhantomDicom {
     ct.sort();
     let nm = dir.path().join("dicom/spect.dcm");
     assert!(nm.exists() && !ct.is_empty());
-    PhantomDicom {
-        _dir: dir,
-        ct,
-        nm,
-    }
+    PhantomDicom { _dir: dir, ct, nm }
 }
 
 fn uid_of(file: &Path, tag: dicom_core::Tag) -> String {
@@ -210,7 +217,10 @@ async fn wait_study(app: &TestApp, id: &str) -> Value {
         if v["state"] != "importing" {
             return v;
         }
-        assert!(start.elapsed() < Duration::from_secs(120), "still importing: {v}");
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "still importing: {v}"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
@@ -236,15 +246,29 @@ async fn orthanc_round_trip_pulls_ct_and_nm_by_uid_and_a_job_runs_on_them() {
     orthanc.push(&files).await;
 
     let dir = tempfile::tempdir().unwrap();
-    let app = TestApp::start_in(dir.path(), |c| c.pacs = vec![pacs_flag("orthanc", oport, "")]).await;
+    let app = TestApp::start_in(dir.path(), |c| {
+        c.pacs = vec![pacs_flag("orthanc", oport, "")]
+    })
+    .await;
     let study = study_uid(&phantom.nm);
-    assert_eq!(study, study_uid(&phantom.ct[0]), "the phantom's CT and NM share a study");
+    assert_eq!(
+        study,
+        study_uid(&phantom.ct[0]),
+        "the phantom's CT and NM share a study"
+    );
 
     // no series named: the one series of each modality is picked
-    let (s, ct) = pull(&app, &json!({"source": {"pacs": "orthanc", "study_instance_uid": study}, "modality": "CT"})).await;
+    let (s, ct) = pull(
+        &app,
+        &json!({"source": {"pacs": "orthanc", "study_instance_uid": study}, "modality": "CT"}),
+    )
+    .await;
     assert_eq!(s, 202, "{ct}");
     assert_eq!(ct["state"], "importing");
-    assert_eq!(ct["source"]["series_instance_uid"], series_uid(&phantom.ct[0]));
+    assert_eq!(
+        ct["source"]["series_instance_uid"],
+        series_uid(&phantom.ct[0])
+    );
     let (s, nm) = pull(&app, &json!({"source": {"pacs": "orthanc", "study_instance_uid": study, "series_instance_uid": series_uid(&phantom.nm)}, "modality": "NM"})).await;
     assert_eq!(s, 202, "{nm}");
 
@@ -267,24 +291,42 @@ async fn orthanc_round_trip_pulls_ct_and_nm_by_uid_and_a_job_runs_on_them() {
             assert!((got - m[(r, c)]).abs() < 1e-9, "affine [{r}][{c}]");
         }
     }
-    let direct_nm = cardiofuse::imaging::load_study(std::slice::from_ref(&phantom.nm), &Default::default()).unwrap();
+    let direct_nm =
+        cardiofuse::imaging::load_study(std::slice::from_ref(&phantom.nm), &Default::default())
+            .unwrap();
     assert_eq!(nm["dims"], json!(direct_nm.volume.geometry.dims));
 
     // QIDO-RS on cardiofuse lists what it pulled
-    let (s, series) = app.get_json(&format!("/dicom-web/studies/{study}/series")).await;
+    let (s, series) = app
+        .get_json(&format!("/dicom-web/studies/{study}/series"))
+        .await;
     assert_eq!(s, 200);
     let mut counts: Vec<(String, i64)> = series
         .as_array()
         .unwrap()
         .iter()
-        .map(|x| (x["00080060"]["Value"][0].as_str().unwrap().to_owned(), x["00201209"]["Value"][0].as_i64().unwrap()))
+        .map(|x| {
+            (
+                x["00080060"]["Value"][0].as_str().unwrap().to_owned(),
+                x["00201209"]["Value"][0].as_i64().unwrap(),
+            )
+        })
         .collect();
     counts.sort();
-    assert_eq!(counts, vec![("CT".to_owned(), phantom.ct.len() as i64), ("NM".to_owned(), 1)]);
+    assert_eq!(
+        counts,
+        vec![
+            ("CT".to_owned(), phantom.ct.len() as i64),
+            ("NM".to_owned(), 1)
+        ]
+    );
 
     // a job runs on the pulled studies
     let job = app
-        .submit_ok(&scanner_job(ct["id"].as_str().unwrap(), nm["id"].as_str().unwrap()))
+        .submit_ok(&scanner_job(
+            ct["id"].as_str().unwrap(),
+            nm["id"].as_str().unwrap(),
+        ))
         .await;
     let done = app
         .wait_for(&job, Duration::from_secs(300), |v| {
@@ -296,10 +338,24 @@ async fn orthanc_round_trip_pulls_ct_and_nm_by_uid_and_a_job_runs_on_them() {
     // a series the PACS does not hold, and a study it does not hold: 422 before anything exists
     let (s, p) = pull(&app, &json!({"source": {"pacs": "orthanc", "study_instance_uid": study, "series_instance_uid": "1.2.3"}, "modality": "CT"})).await;
     assert_eq!(s, 422, "{p}");
-    assert!(p["detail"].as_str().unwrap().contains(&series_uid(&phantom.nm)), "lists the series: {p}");
-    let (s, _) = pull(&app, &json!({"source": {"pacs": "orthanc", "study_instance_uid": "1.2.3.4"}, "modality": "CT"})).await;
+    assert!(
+        p["detail"]
+            .as_str()
+            .unwrap()
+            .contains(&series_uid(&phantom.nm)),
+        "lists the series: {p}"
+    );
+    let (s, _) = pull(
+        &app,
+        &json!({"source": {"pacs": "orthanc", "study_instance_uid": "1.2.3.4"}, "modality": "CT"}),
+    )
+    .await;
     assert_eq!(s, 422);
-    let (s, p) = pull(&app, &json!({"source": {"pacs": "elsewhere", "study_instance_uid": study}, "modality": "CT"})).await;
+    let (s, p) = pull(
+        &app,
+        &json!({"source": {"pacs": "elsewhere", "study_instance_uid": study}, "modality": "CT"}),
+    )
+    .await;
     assert_eq!(s, 422);
     assert!(p["detail"].as_str().unwrap().contains("orthanc"), "{p}");
     let (_, list) = app.get_json("/v1/studies").await;
@@ -348,7 +404,9 @@ async fn orthanc_pushes_a_study_to_cardiofuse_stow_rs_and_it_appears_complete() 
     );
 
     // the study appears, complete: one cardiofuse study per series
-    let (s, series) = app.get_json(&format!("/dicom-web/studies/{study}/series")).await;
+    let (s, series) = app
+        .get_json(&format!("/dicom-web/studies/{study}/series"))
+        .await;
     assert_eq!(s, 200);
     let series = series.as_array().unwrap();
     assert_eq!(series.len(), 2, "{series:?}");
@@ -370,7 +428,10 @@ async fn orthanc_pushes_a_study_to_cardiofuse_stow_rs_and_it_appears_complete() 
     assert_eq!(studies[0]["0020000D"]["Value"][0], study);
     assert_eq!(studies[0]["00201208"]["Value"][0], phantom.ct.len() + 1);
     let (_, instances) = app
-        .get_json(&format!("/dicom-web/studies/{study}/series/{}/instances", series_uid(&phantom.ct[0])))
+        .get_json(&format!(
+            "/dicom-web/studies/{study}/series/{}/instances",
+            series_uid(&phantom.ct[0])
+        ))
         .await;
     assert_eq!(instances.as_array().unwrap().len(), phantom.ct.len());
 
@@ -472,7 +533,11 @@ impl Proxy {
                     let Some(head) = read_head(&mut client).await else {
                         return;
                     };
-                    let line = String::from_utf8_lossy(&head).lines().next().unwrap_or("").to_owned();
+                    let line = String::from_utf8_lossy(&head)
+                        .lines()
+                        .next()
+                        .unwrap_or("")
+                        .to_owned();
                     let path = line.split(' ').nth(1).unwrap_or("");
                     // WADO-RS series retrieval: /dicom-web/studies/X/series/Y with nothing after
                     let is_wado = path.split('/').filter(|s| !s.is_empty()).count() == 5
@@ -538,17 +603,36 @@ async fn fault_case(fault: Fault, expect_in_detail: &str) {
     })
     .await;
     let study = study_uid(&phantom.ct[0]);
-    let (s, v) = pull(&app, &json!({"source": {"pacs": "flaky", "study_instance_uid": study}, "modality": "CT"})).await;
+    let (s, v) = pull(
+        &app,
+        &json!({"source": {"pacs": "flaky", "study_instance_uid": study}, "modality": "CT"}),
+    )
+    .await;
     assert_eq!(s, 202, "{v}");
     let v = wait_study(&app, v["id"].as_str().unwrap()).await;
     assert_eq!(v["state"], "failed", "{v}");
-    assert_eq!(v["problem"]["type"], "urn:cardiofuse:problem:pacs-unavailable", "{v}");
+    assert_eq!(
+        v["problem"]["type"], "urn:cardiofuse:problem:pacs-unavailable",
+        "{v}"
+    );
     let detail = v["problem"]["detail"].as_str().unwrap();
-    assert!(detail.contains("flaky") && detail.contains(expect_in_detail), "{fault:?}: {detail}");
+    assert!(
+        detail.contains("flaky") && detail.contains(expect_in_detail),
+        "{fault:?}: {detail}"
+    );
     assert_eq!(v["attempts"], 3, "{v}");
-    assert_eq!(proxy.wado_requests.load(Ordering::SeqCst), 3, "1 + retries=2 WADO-RS requests");
+    assert_eq!(
+        proxy.wado_requests.load(Ordering::SeqCst),
+        3,
+        "1 + retries=2 WADO-RS requests"
+    );
     // nothing half-stored: no study row, no file
-    assert_eq!(app.get_json(&format!("/v1/studies/{}/volume", v["id"].as_str().unwrap())).await.0, 404);
+    assert_eq!(
+        app.get_json(&format!("/v1/studies/{}/volume", v["id"].as_str().unwrap()))
+            .await
+            .0,
+        404
+    );
     let left = stored_files(&app.data_dir);
     assert!(left.is_empty(), "left behind: {left:?}");
     // a failed import can be deleted
@@ -587,12 +671,22 @@ async fn pacs_down_at_request_time_is_502_and_creates_nothing() {
     // no Orthanc needed: nothing listens on the port
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
-    let app = TestApp::start_in(dir.path(), |c| c.pacs = vec![pacs_flag("down", port, "retries=1")]).await;
-    let (s, p) = pull(&app, &json!({"source": {"pacs": "down", "study_instance_uid": "1.2.3"}, "modality": "CT"})).await;
+    let app = TestApp::start_in(dir.path(), |c| {
+        c.pacs = vec![pacs_flag("down", port, "retries=1")]
+    })
+    .await;
+    let (s, p) = pull(
+        &app,
+        &json!({"source": {"pacs": "down", "study_instance_uid": "1.2.3"}, "modality": "CT"}),
+    )
+    .await;
     assert_eq!(s, 502, "{p}");
     assert_eq!(p["type"], "urn:cardiofuse:problem:pacs-unavailable");
     let d = p["detail"].as_str().unwrap();
-    assert!(d.contains("down") && d.contains("2 attempts") && d.contains("cannot reach"), "{d}");
+    assert!(
+        d.contains("down") && d.contains("2 attempts") && d.contains("cannot reach"),
+        "{d}"
+    );
     let (_, list) = app.get_json("/v1/studies").await;
     assert_eq!(list["items"], json!([]));
     assert!(stored_files(&app.data_dir).is_empty());

@@ -164,7 +164,7 @@ pub struct PendingStudy {
 #[serde(untagged)]
 pub enum StudyResource {
     /// Stored.
-    Ready(Study),
+    Ready(Box<Study>),
     /// Importing or failed.
     Pending(PendingStudy),
 }

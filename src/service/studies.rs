@@ -398,7 +398,9 @@ pub async fn get_study(
 ) -> Result<Json<StudyResource>, AppError> {
     let id = parse_id("study", &raw)?;
     if let Some(s) = state.store.get_study(id).await? {
-        return Ok(Json(StudyResource::Ready(with_source(&state, s).await?)));
+        return Ok(Json(StudyResource::Ready(Box::new(
+            with_source(&state, s).await?,
+        ))));
     }
     let pending = state
         .store
@@ -438,7 +440,9 @@ pub async fn list_studies(
     let pending = state.store.list_pending_imports(before, limit + 1).await?;
     let mut items = Vec::with_capacity(stored.len() + pending.len());
     for s in stored {
-        items.push(StudyResource::Ready(with_source(&state, s).await?));
+        items.push(StudyResource::Ready(Box::new(
+            with_source(&state, s).await?,
+        )));
     }
     items.extend(
         pending

@@ -197,7 +197,7 @@ pub fn identify_dicom(bytes: &[u8], max_inflated: u64) -> Result<DicomIdentity, 
         number_of_frames: uint(&object, tags::NUMBER_OF_FRAMES, 0)
             .ok()
             .flatten()
-            .map_or(1, |f| f.max(1) as u32),
+            .map_or(1, |f| f.max(1)),
         has_pixels: object.get(tags::PIXEL_DATA).is_some(),
     })
 }

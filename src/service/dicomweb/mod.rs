@@ -279,7 +279,10 @@ mod tests {
             Some(("xyz".into(), None))
         );
         // Orthanc 1.10's DICOMweb plugin sends a 73-character boundary (RFC 2046 says 70)
-        let orthanc = format!("multipart/related; type=\"application/dicom\"; boundary={}", "a".repeat(73));
+        let orthanc = format!(
+            "multipart/related; type=\"application/dicom\"; boundary={}",
+            "a".repeat(73)
+        );
         assert_eq!(related_boundary(&orthanc).unwrap().0.len(), 73);
         assert_eq!(related_boundary("multipart/form-data; boundary=x"), None);
         assert_eq!(related_boundary("multipart/related; type=x"), None);
