@@ -32,3 +32,17 @@ CREATE TABLE dicom_instances (
 );
 CREATE INDEX dicom_instances_sop ON dicom_instances (sop_instance_uid);
 CREATE INDEX dicom_instances_study ON dicom_instances (study_instance_uid, series_instance_uid);
+
+-- Delivery of a job's DICOM artifacts to a PACS (a job's `deliver` option).
+-- Separate from the job's state: a failed delivery never changes a
+-- succeeded job or its artifacts.
+CREATE TABLE job_deliveries (
+    job_id     TEXT PRIMARY KEY REFERENCES jobs (id) ON DELETE CASCADE,
+    pacs       TEXT NOT NULL,
+    state      TEXT NOT NULL CHECK (state IN ('pending', 'delivering', 'delivered', 'failed')),
+    attempts   INTEGER NOT NULL DEFAULT 0,
+    instances  INTEGER NOT NULL DEFAULT 0,
+    error      TEXT,                               -- JSON problem object when failed
+    updated_at INTEGER NOT NULL
+);
+CREATE INDEX job_deliveries_state ON job_deliveries (state);

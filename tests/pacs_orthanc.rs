@@ -692,3 +692,158 @@ async fn pacs_down_at_request_time_is_502_and_creates_nothing() {
     assert!(stored_files(&app.data_dir).is_empty());
     app.stop().await;
 }
+
+/// A job runner standing in for the DICOM result writers: its one artifact is
+/// a DICOM object (the phantom's NM file), listed as `application/dicom`, and
+/// a NIfTI beside it that delivery must leave alone.
+struct DicomArtifactRunner(PathBuf);
+
+impl cardiofuse::jobs::JobRunner for DicomArtifactRunner {
+    fn run(
+        &self,
+        request: &cardiofuse::pipeline::PipelineRequest,
+        _: &dyn cardiofuse::pipeline::Progress,
+        _: &cardiofuse::cancel::CancelFlag,
+    ) -> Result<cardiofuse::pipeline::PipelineOutput, cardiofuse::pipeline::PipelineError> {
+        std::fs::copy(&self.0, request.output_dir.join("result.dcm")).unwrap();
+        std::fs::write(request.output_dir.join("notes.txt"), b"not DICOM").unwrap();
+        Ok(cardiofuse::pipeline::PipelineOutput {
+            artifacts: vec![
+                cardiofuse::pipeline::ArtifactFile {
+                    name: "result.dcm".into(),
+                    media_type: "application/dicom".into(),
+                },
+                cardiofuse::pipeline::ArtifactFile {
+                    name: "notes.txt".into(),
+                    media_type: "text/plain".into(),
+                },
+            ],
+            stage_seconds: Vec::new(),
+            metrics: Vec::new(),
+        })
+    }
+}
+
+async fn wait_delivery(app: &TestApp, job: &str, state: &str) -> Value {
+    let start = Instant::now();
+    loop {
+        let (status, v) = app.get_json(&format!("/v1/jobs/{job}/delivery")).await;
+        if status == 200 && v["state"] == state {
+            return v;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "delivery not {state}: {status} {v}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn delivery_to_a_down_pacs_fails_without_losing_results_and_the_retry_delivers() {
+    if !orthanc_available() {
+        return;
+    }
+    let phantom = phantom_dicom(4104);
+    let oport = free_port();
+    let dir = tempfile::tempdir().unwrap();
+    let runner: Arc<dyn cardiofuse::jobs::JobRunner> =
+        Arc::new(DicomArtifactRunner(phantom.nm.clone()));
+    let app = TestApp::start_with(
+        dir.path(),
+        |c| c.pacs = vec![pacs_flag("archive", oport, "retries=1")],
+        Some(runner),
+    )
+    .await;
+    let (cta, spect) = app.upload_pair().await;
+    let mut body = scanner_job(&cta, &spect);
+    body["deliver"] = json!({"pacs": "nowhere"});
+    let r = app.submit(&body, None).await;
+    assert_eq!(
+        r.status().as_u16(),
+        422,
+        "an unknown PACS is refused at submission"
+    );
+    body["deliver"] = json!({"pacs": "archive"});
+    let job = app.submit_ok(&body).await;
+    let done = app.wait_for_state(&job, "succeeded").await;
+    assert_eq!(done["state"], "succeeded");
+
+    // nothing listens on the port yet: delivery fails after 1 + retries attempts
+    let failed = wait_delivery(&app, &job, "failed").await;
+    assert_eq!(failed["attempts"], 2, "{failed}");
+    assert_eq!(
+        failed["problem"]["type"],
+        "urn:cardiofuse:problem:pacs-unavailable"
+    );
+    assert!(failed["problem"]["detail"]
+        .as_str()
+        .unwrap()
+        .contains("archive"));
+    let (_, job_now) = app.get_json(&format!("/v1/jobs/{job}")).await;
+    assert_eq!(
+        job_now["state"], "succeeded",
+        "a failed delivery leaves the job as it was"
+    );
+    let r = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{job}/artifacts/result.dcm")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(
+        r.bytes().await.unwrap().as_ref(),
+        std::fs::read(&phantom.nm).unwrap().as_slice()
+    );
+
+    // the archive comes up; the retry delivers the DICOM artifact only
+    let orthanc = Orthanc::start(oport, None).await;
+    let r = app
+        .client
+        .post(app.url(&format!("/v1/jobs/{job}/deliver")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 202);
+    let delivered = wait_delivery(&app, &job, "delivered").await;
+    assert_eq!(delivered["instances"], 1, "{delivered}");
+    let sop = uid_of(&phantom.nm, dicom_dictionary_std::tags::SOP_INSTANCE_UID);
+    let found: Value = reqwest::Client::new()
+        .get(orthanc.url(&format!("/dicom-web/instances?SOPInstanceUID={sop}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        found.as_array().map(Vec::len),
+        Some(1),
+        "Orthanc holds the delivered object: {found}"
+    );
+    let stats: Value = reqwest::Client::new()
+        .get(orthanc.url("/statistics"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        stats["CountInstances"], 1,
+        "only the application/dicom artifact was sent"
+    );
+
+    // a job without `deliver` has nothing to retry
+    let plain = app.submit_ok(&scanner_job(&cta, &spect)).await;
+    app.wait_for_state(&plain, "succeeded").await;
+    let r = app
+        .client
+        .post(app.url(&format!("/v1/jobs/{plain}/deliver")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 422);
+    app.stop().await;
+}

@@ -246,6 +246,52 @@ pub struct SubmitJob {
     /// What to compute, checked by [`crate::pipeline::JobSpec::parse`].
     #[serde(flatten)]
     pub options: JobOptions,
+    /// After the job succeeds, push its DICOM artifacts to this PACS.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deliver: Option<Deliver>,
+}
+
+/// A job's `deliver` option: push every `application/dicom` artifact to a
+/// configured PACS by STOW-RS after the job succeeds (docs/pacs.md).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Deliver {
+    /// A configured server name (`--pacs NAME=URL`).
+    pub pacs: String,
+}
+
+/// Where a job's delivery stands (`GET /v1/jobs/{id}/delivery`).
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct Delivery {
+    /// The job.
+    pub job_id: Uuid,
+    /// The PACS.
+    pub pacs: String,
+    /// `pending` (waiting to run), `delivering`, `delivered` or `failed`.
+    pub state: String,
+    /// STOW-RS attempts made by the last run.
+    pub attempts: u32,
+    /// DICOM artifacts the PACS stored.
+    pub instances: u32,
+    /// Why it failed; the job's results are untouched.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub problem: Option<Problem>,
+    /// RFC 3339.
+    pub updated_at: String,
+}
+
+impl From<crate::store::pacs::DeliveryRecord> for Delivery {
+    fn from(r: crate::store::pacs::DeliveryRecord) -> Self {
+        Delivery {
+            job_id: r.job_id,
+            pacs: r.pacs,
+            state: r.state,
+            attempts: r.attempts,
+            instances: r.instances,
+            problem: r.error.and_then(|e| serde_json::from_value(e).ok()),
+            updated_at: rfc3339(r.updated_at),
+        }
+    }
 }
 
 impl<'de> Deserialize<'de> for SubmitJob {
@@ -262,12 +308,20 @@ impl<'de> Deserialize<'de> for SubmitJob {
         };
         let cta_study_id = id("cta_study_id")?;
         let spect_study_id = id("spect_study_id")?;
+        let deliver = body
+            .remove("deliver")
+            .map(|v| {
+                serde_json::from_value::<Deliver>(v)
+                    .map_err(|e| D::Error::custom(format!("deliver: {e}")))
+            })
+            .transpose()?;
         let options =
             JobOptions::deserialize(serde_json::Value::Object(body)).map_err(D::Error::custom)?;
         Ok(SubmitJob {
             cta_study_id,
             spect_study_id,
             options,
+            deliver,
         })
     }
 }
@@ -297,6 +351,18 @@ impl utoipa::PartialSchema for SubmitJob {
         body.properties.insert(
             "spect_study_id".into(),
             id("The SPECT study (modality `NM`): the moving image."),
+        );
+        body.properties.insert(
+            "deliver".into(),
+            Object::builder()
+                .schema_type(Type::Object)
+                .property("pacs", Object::builder().schema_type(Type::String))
+                .required("pacs")
+                .additional_properties(Some(utoipa::openapi::schema::AdditionalProperties::FreeForm(false)))
+                .description(Some(
+                    "After the job succeeds, push every application/dicom artifact to this configured PACS by STOW-RS (retried; a failure never loses the results; POST /v1/jobs/{id}/deliver runs it again).",
+                ))
+                .into(),
         );
         body.required = vec!["cta_study_id".into(), "spect_study_id".into()];
         body.description = Some(

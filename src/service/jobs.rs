@@ -160,11 +160,22 @@ pub async fn submit_job(
             )));
         }
     }
-    let request = serde_json::json!({
+    let mut request = serde_json::json!({
         "cta_study_id": body.cta_study_id,
         "spect_study_id": body.spect_study_id,
         "options": spec,
     });
+    if let Some(d) = &body.deliver {
+        if state.pacs.get(&d.pacs).is_none() {
+            return Err(AppError::unprocessable(format!(
+                "deliver: no PACS named `{}` is configured (configured: {})",
+                d.pacs.chars().take(64).collect::<String>(),
+                state.pacs.names().join(", ")
+            )));
+        }
+        // beside the options (the pipeline never sees it); absent keeps old request hashes
+        request["deliver"] = serde_json::json!({ "pacs": d.pacs });
+    }
     let request = canonical(&request);
     let request_sha256 = hex::encode(Sha256::digest(canonical_text(&request).as_bytes()));
     let new = NewJob {

@@ -6,6 +6,7 @@
 //! accepting, lets running jobs finish for the grace period, releases the
 //! rest to the queue and closes the database.
 
+pub mod deliver;
 pub mod dicomweb;
 pub mod dto;
 pub mod error;
@@ -166,6 +167,8 @@ impl Application {
             pacs: Arc::new(pacs),
         };
         let router = router(state.clone());
+        // deliveries of succeeded jobs to their PACS; stops with the server
+        tokio::spawn(deliver::run_deliveries(state.clone()));
         tracing::info!(port, data_dir = %state.config.data_dir.display(), "cardiofuse built");
         Ok(Application {
             listener,

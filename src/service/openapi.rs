@@ -3,7 +3,7 @@
 //! `cardiofuse openapi` writes [`document`] to `openapi/openapi.json`; a test
 //! fails when the committed file differs, so the document cannot drift.
 
-use super::{dicomweb, health, jobs, studies, AppState};
+use super::{deliver, dicomweb, health, jobs, studies, AppState};
 use axum::extract::DefaultBodyLimit;
 use std::convert::Infallible;
 use tower_http::limit::RequestBodyLimitLayer;
@@ -55,6 +55,8 @@ pub fn api_router(upload_limit: usize) -> OpenApiRouter<AppState> {
         .routes(routes!(jobs::submit_job, jobs::list_jobs))
         .routes(routes!(jobs::get_job))
         .routes(routes!(jobs::cancel_job))
+        .routes(routes!(deliver::get_delivery))
+        .routes(routes!(deliver::retry_delivery))
         .routes(routes!(jobs::job_events))
         .routes(routes!(jobs::list_artifacts))
         .routes(routes!(jobs::get_artifact))

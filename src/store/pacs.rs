@@ -143,7 +143,160 @@ pub struct DicomStudyRow {
     pub instances: i64,
 }
 
+/// A job's delivery to a PACS.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeliveryRecord {
+    /// The job.
+    pub job_id: Uuid,
+    /// The PACS name.
+    pub pacs: String,
+    /// `pending`, `delivering`, `delivered`, `failed`.
+    pub state: String,
+    /// STOW-RS attempts of the last run.
+    pub attempts: u32,
+    /// Instances stored by the PACS.
+    pub instances: u32,
+    /// Problem object when failed.
+    pub error: Option<serde_json::Value>,
+    /// Unix ms.
+    pub updated_at: i64,
+}
+
+#[derive(sqlx::FromRow)]
+struct DeliveryRow {
+    job_id: String,
+    pacs: String,
+    state: String,
+    attempts: i64,
+    instances: i64,
+    error: Option<String>,
+    updated_at: i64,
+}
+
+impl TryFrom<DeliveryRow> for DeliveryRecord {
+    type Error = StoreError;
+    fn try_from(r: DeliveryRow) -> Result<Self, StoreError> {
+        Ok(DeliveryRecord {
+            job_id: Uuid::parse_str(&r.job_id)
+                .map_err(|e| StoreError::Malformed(format!("job_id: {e}")))?,
+            pacs: r.pacs,
+            state: r.state,
+            attempts: r.attempts as u32,
+            instances: r.instances as u32,
+            error: r
+                .error
+                .as_deref()
+                .map(|e| super::from_json("error", e))
+                .transpose()?,
+            updated_at: r.updated_at,
+        })
+    }
+}
+
 impl Store {
+    /// Creates a `pending` delivery for every succeeded job that asked for
+    /// one and has none yet; returns how many.
+    ///
+    /// # Errors
+    /// [`StoreError::Database`].
+    pub async fn schedule_deliveries(&self) -> Result<u64, StoreError> {
+        let done = sqlx::query(
+            "INSERT INTO job_deliveries (job_id, pacs, state, updated_at)
+             SELECT id, json_extract(request, '$.deliver.pacs'), 'pending', ?1 FROM jobs
+             WHERE state = 'succeeded' AND json_extract(request, '$.deliver.pacs') IS NOT NULL
+               AND id NOT IN (SELECT job_id FROM job_deliveries)",
+        )
+        .bind(super::clock::now_ms())
+        .execute(self.writer())
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    /// Takes one `pending` delivery (it becomes `delivering`).
+    ///
+    /// # Errors
+    /// [`StoreError::Database`] or a malformed row.
+    pub async fn claim_delivery(&self) -> Result<Option<DeliveryRecord>, StoreError> {
+        let row: Option<DeliveryRow> = sqlx::query_as(
+            "UPDATE job_deliveries SET state = 'delivering', updated_at = ?1
+             WHERE job_id = (SELECT job_id FROM job_deliveries WHERE state = 'pending' ORDER BY updated_at LIMIT 1)
+             RETURNING job_id, pacs, state, attempts, instances, error, updated_at",
+        )
+        .bind(super::clock::now_ms())
+        .fetch_optional(self.writer())
+        .await?;
+        row.map(DeliveryRecord::try_from).transpose()
+    }
+
+    /// Records how a delivery ended.
+    ///
+    /// # Errors
+    /// [`StoreError::Database`].
+    pub async fn finish_delivery(
+        &self,
+        job_id: Uuid,
+        delivered: bool,
+        attempts: u32,
+        instances: u32,
+        error: Option<&serde_json::Value>,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE job_deliveries SET state = ?2, attempts = ?3, instances = ?4, error = ?5, updated_at = ?6 WHERE job_id = ?1",
+        )
+        .bind(job_id.to_string())
+        .bind(if delivered { "delivered" } else { "failed" })
+        .bind(attempts as i64)
+        .bind(instances as i64)
+        .bind(error.map(|e| e.to_string()))
+        .bind(super::clock::now_ms())
+        .execute(self.writer())
+        .await?;
+        Ok(())
+    }
+
+    /// A job's delivery.
+    ///
+    /// # Errors
+    /// [`StoreError::Database`] or a malformed row.
+    pub async fn get_delivery(&self, job_id: Uuid) -> Result<Option<DeliveryRecord>, StoreError> {
+        let row: Option<DeliveryRow> = sqlx::query_as(
+            "SELECT job_id, pacs, state, attempts, instances, error, updated_at FROM job_deliveries WHERE job_id = ?1",
+        )
+        .bind(job_id.to_string())
+        .fetch_optional(self.reader())
+        .await?;
+        row.map(DeliveryRecord::try_from).transpose()
+    }
+
+    /// Puts a finished delivery back to `pending` (`POST /v1/jobs/{id}/deliver`);
+    /// `false` when it is pending or delivering already.
+    ///
+    /// # Errors
+    /// [`StoreError::Database`].
+    pub async fn retry_delivery(&self, job_id: Uuid) -> Result<bool, StoreError> {
+        let done = sqlx::query(
+            "UPDATE job_deliveries SET state = 'pending', updated_at = ?2
+             WHERE job_id = ?1 AND state IN ('delivered', 'failed')",
+        )
+        .bind(job_id.to_string())
+        .bind(super::clock::now_ms())
+        .execute(self.writer())
+        .await?;
+        Ok(done.rows_affected() > 0)
+    }
+
+    /// Deliveries left `delivering` by a stopped process go back to `pending`.
+    ///
+    /// # Errors
+    /// [`StoreError::Database`].
+    pub async fn requeue_interrupted_deliveries(&self) -> Result<u64, StoreError> {
+        let done =
+            sqlx::query("UPDATE job_deliveries SET state = 'pending' WHERE state = 'delivering'")
+                .execute(self.writer())
+                .await?;
+        Ok(done.rows_affected())
+    }
+
     /// Records a new import in state `importing`.
     ///
     /// # Errors
