@@ -16,8 +16,8 @@ pub mod resample;
 pub mod study;
 
 pub use dicom::{
-    decode_dicom_frames, load_dicom_bytes, load_dicom_zip_bytes, DicomFrames, DicomSource,
-    SourceInstance, DICOM_SOURCE_FILE,
+    decode_dicom_frames, identify_dicom, load_dicom_bytes, load_dicom_zip_bytes, DicomFrames,
+    DicomIdentity, DicomSource, SourceInstance, DICOM_SOURCE_FILE,
 };
 pub use error::{ErrorClass, ImagingError, SeriesSummary};
 pub use geometry::{Geometry, GeometryError, Volume};

@@ -96,6 +96,119 @@ pub struct Study {
     pub volume: VolumeInfo,
     /// RFC 3339.
     pub created_at: String,
+    /// Always `ready` here: decoded, validated, usable by jobs.
+    pub state: StudyState,
+    /// The PACS series it was pulled from, for a pulled study.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<PacsSource>,
+}
+
+/// Where a study stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum StudyState {
+    /// Being retrieved from a PACS and decoded.
+    Importing,
+    /// Stored and usable by jobs.
+    Ready,
+    /// The import stopped; `problem` says why. Nothing of it was kept.
+    Failed,
+}
+
+/// A PACS series (in a pull request and on the study pulled from it).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PacsSource {
+    /// A configured server name (`--pacs NAME=URL`).
+    pub pacs: String,
+    /// StudyInstanceUID on that server.
+    pub study_instance_uid: String,
+    /// SeriesInstanceUID; optional in a request (the one series of the
+    /// requested modality is picked), always given on a study.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub series_instance_uid: Option<String>,
+}
+
+/// `POST /v1/studies` with `Content-Type: application/json`: pull a series from a PACS.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PullStudy {
+    /// The PACS series.
+    pub source: PacsSource,
+    /// `CT` (the CTA) or `NM` (the SPECT).
+    pub modality: Modality,
+}
+
+/// A study that is not (yet) stored: importing from a PACS, or failed.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct PendingStudy {
+    /// Study id (UUIDv7); the stored study keeps it.
+    pub id: Uuid,
+    /// `CT` or `NM`.
+    pub modality: Modality,
+    /// `importing` or `failed`.
+    pub state: StudyState,
+    /// The PACS series.
+    pub source: PacsSource,
+    /// Retrieval attempts made so far.
+    pub attempts: u32,
+    /// Why it failed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub problem: Option<Problem>,
+    /// RFC 3339.
+    pub created_at: String,
+}
+
+/// A study resource: stored (`state` `ready`) or pending (`importing`, `failed`).
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum StudyResource {
+    /// Stored.
+    Ready(Box<Study>),
+    /// Importing or failed.
+    Pending(PendingStudy),
+}
+
+impl StudyResource {
+    /// The id.
+    pub fn id(&self) -> Uuid {
+        match self {
+            StudyResource::Ready(s) => s.id,
+            StudyResource::Pending(p) => p.id,
+        }
+    }
+}
+
+impl From<crate::store::pacs::ImportRecord> for PacsSource {
+    fn from(r: crate::store::pacs::ImportRecord) -> Self {
+        PacsSource {
+            pacs: r.pacs,
+            study_instance_uid: r.study_instance_uid,
+            series_instance_uid: Some(r.series_instance_uid),
+        }
+    }
+}
+
+impl From<crate::store::pacs::ImportRecord> for PendingStudy {
+    fn from(r: crate::store::pacs::ImportRecord) -> Self {
+        use crate::store::pacs::ImportState;
+        PendingStudy {
+            id: r.id,
+            modality: r.modality,
+            state: match r.state {
+                ImportState::Importing => StudyState::Importing,
+                ImportState::Ready => StudyState::Ready,
+                ImportState::Failed => StudyState::Failed,
+            },
+            attempts: r.attempts,
+            problem: r
+                .error
+                .clone()
+                .and_then(|e| serde_json::from_value::<Problem>(e).ok()),
+            created_at: rfc3339(r.created_at),
+            source: r.into(),
+        }
+    }
 }
 
 impl From<StudyRecord> for Study {
@@ -116,6 +229,8 @@ impl From<StudyRecord> for Study {
                 href: format!("/v1/studies/{}/volume", s.id),
             },
             created_at: rfc3339(s.created_at),
+            state: StudyState::Ready,
+            source: None,
         }
     }
 }
@@ -131,6 +246,52 @@ pub struct SubmitJob {
     /// What to compute, checked by [`crate::pipeline::JobSpec::parse`].
     #[serde(flatten)]
     pub options: JobOptions,
+    /// After the job succeeds, push its DICOM artifacts to this PACS.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deliver: Option<Deliver>,
+}
+
+/// A job's `deliver` option: push every `application/dicom` artifact to a
+/// configured PACS by STOW-RS after the job succeeds (docs/pacs.md).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Deliver {
+    /// A configured server name (`--pacs NAME=URL`).
+    pub pacs: String,
+}
+
+/// Where a job's delivery stands (`GET /v1/jobs/{id}/delivery`).
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct Delivery {
+    /// The job.
+    pub job_id: Uuid,
+    /// The PACS.
+    pub pacs: String,
+    /// `pending` (waiting to run), `delivering`, `delivered` or `failed`.
+    pub state: String,
+    /// STOW-RS attempts made by the last run.
+    pub attempts: u32,
+    /// DICOM artifacts the PACS stored.
+    pub instances: u32,
+    /// Why it failed; the job's results are untouched.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub problem: Option<Problem>,
+    /// RFC 3339.
+    pub updated_at: String,
+}
+
+impl From<crate::store::pacs::DeliveryRecord> for Delivery {
+    fn from(r: crate::store::pacs::DeliveryRecord) -> Self {
+        Delivery {
+            job_id: r.job_id,
+            pacs: r.pacs,
+            state: r.state,
+            attempts: r.attempts,
+            instances: r.instances,
+            problem: r.error.and_then(|e| serde_json::from_value(e).ok()),
+            updated_at: rfc3339(r.updated_at),
+        }
+    }
 }
 
 impl<'de> Deserialize<'de> for SubmitJob {
@@ -147,12 +308,20 @@ impl<'de> Deserialize<'de> for SubmitJob {
         };
         let cta_study_id = id("cta_study_id")?;
         let spect_study_id = id("spect_study_id")?;
+        let deliver = body
+            .remove("deliver")
+            .map(|v| {
+                serde_json::from_value::<Deliver>(v)
+                    .map_err(|e| D::Error::custom(format!("deliver: {e}")))
+            })
+            .transpose()?;
         let options =
             JobOptions::deserialize(serde_json::Value::Object(body)).map_err(D::Error::custom)?;
         Ok(SubmitJob {
             cta_study_id,
             spect_study_id,
             options,
+            deliver,
         })
     }
 }
@@ -182,6 +351,18 @@ impl utoipa::PartialSchema for SubmitJob {
         body.properties.insert(
             "spect_study_id".into(),
             id("The SPECT study (modality `NM`): the moving image."),
+        );
+        body.properties.insert(
+            "deliver".into(),
+            Object::builder()
+                .schema_type(Type::Object)
+                .property("pacs", Object::builder().schema_type(Type::String))
+                .required("pacs")
+                .additional_properties(Some(utoipa::openapi::schema::AdditionalProperties::FreeForm(false)))
+                .description(Some(
+                    "After the job succeeds, push every application/dicom artifact to this configured PACS by STOW-RS (retried; a failure never loses the results; POST /v1/jobs/{id}/deliver runs it again).",
+                ))
+                .into(),
         );
         body.required = vec!["cta_study_id".into(), "spect_study_id".into()];
         body.description = Some(
