@@ -17,6 +17,10 @@
 //!   registered SPECT cloud to the CTA cloud) and the coarse stage's landmark
 //!   residual.
 
+pub mod territory;
+
+pub use territory::{myocardium_agreement, AhaFrame, MyocardiumAgreement};
+
 use crate::pointcloud::{centroid, KdTree, Pca};
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};

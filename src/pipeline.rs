@@ -28,6 +28,7 @@ mod clock;
 mod fixed;
 pub mod job_report;
 mod outputs;
+pub mod qa;
 mod source;
 pub mod spec;
 
@@ -200,6 +201,8 @@ pub struct PipelineOutput {
     pub stage_seconds: Vec<(String, f64)>,
     /// Figures to record (stage timings included).
     pub metrics: Vec<Metric>,
+    /// QA without ground truth (automatic methods; `None` for `scanner` and `manual`).
+    pub review: Option<qa::Review>,
 }
 
 /// Why a run stopped. [`PipelineError::is_retryable`] tells whether another

@@ -6,8 +6,9 @@ use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 
 /// Everything measured for one fine method on one case with or without the
-/// coarse stage. Missing figures (a stage failed) are `None`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// coarse stage. Missing figures (a stage failed) are `None`. Method
+/// `coarse` (with `coarse` true) is the coarse similarity alone.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct ResultRow {
     /// Case folder name.
     pub case: String,
@@ -35,6 +36,32 @@ pub struct ResultRow {
     /// Dice of the SPECT truth myocardium pulled onto the CTA grid through the
     /// estimate vs through the true transform (nearest neighbour).
     pub dice: Option<f64>,
+    /// Mean `|T̂⁻¹(x) − T⁻¹(x)|` over the true CTA LV myocardium voxels
+    /// (SPECT mm; [`crate::metrics::myocardium_agreement`]).
+    pub voxel_error_mm: Option<f64>,
+    /// Its 90th percentile over the voxels of the case (mm).
+    pub voxel_error_p90_mm: Option<f64>,
+    /// Fraction of true myocardium voxels whose AHA segment under the
+    /// estimate is the truth's.
+    pub segment_agreement: Option<f64>,
+    /// The same for the LAD / RCA / LCX territory.
+    pub territory_agreement: Option<f64>,
+    /// QA verdict (truth-free; coarse rows only).
+    pub needs_review: Option<bool>,
+    /// QA reasons, `;`-separated ([`crate::pipeline::qa::ReviewReason::name`]).
+    pub review_reasons: Option<String>,
+    /// QA signal: mean surface residual (mm).
+    pub qa_surface_mm: Option<f64>,
+    /// QA signal: landmark residual after registration (mm).
+    pub qa_landmark_mm: Option<f64>,
+    /// QA signal: coarse vs whole map, mean over the SPECT epicardium (mm).
+    pub qa_coarse_fine_mm: Option<f64>,
+    /// QA signal: roll of best uptake/myocardium agreement (degrees).
+    pub qa_roll_best_deg: Option<f64>,
+    /// QA signal: agreement gained at the best roll (R²).
+    pub qa_roll_gain: Option<f64>,
+    /// QA signal: agreement at 0° minus the best far roll (R²).
+    pub qa_roll_margin: Option<f64>,
     /// Wall time of the fine registration (s).
     pub fine_s: Option<f64>,
     /// Wall time of landmarks + coarse registration of this case (s); the same
@@ -61,6 +88,12 @@ pub enum Metric {
     Gce,
     /// Point distance to the true partners.
     MpeCorrespondence,
+    /// Displacement error inside the true myocardium.
+    VoxelError,
+    /// AHA segment agreement.
+    SegmentAgreement,
+    /// Coronary territory agreement.
+    TerritoryAgreement,
     /// Dice of the resampled SPECT myocardium.
     Dice,
     /// Fine registration time.
@@ -69,13 +102,16 @@ pub enum Metric {
 
 impl Metric {
     /// All, in table order (the paper's four first).
-    pub const ALL: [Metric; 8] = [
+    pub const ALL: [Metric; 11] = [
+        Metric::MpeCorrespondence,
+        Metric::VoxelError,
+        Metric::SegmentAgreement,
+        Metric::TerritoryAgreement,
         Metric::Mpe,
         Metric::MpeSurface,
         Metric::Ae,
         Metric::Mge,
         Metric::Gce,
-        Metric::MpeCorrespondence,
         Metric::Dice,
         Metric::Time,
     ];
@@ -88,7 +124,10 @@ impl Metric {
             Metric::Ae => "AE(°)",
             Metric::Mge => "MGE(mm)",
             Metric::Gce => "GCE(mm)",
-            Metric::MpeCorrespondence => "MPE vs true partners(mm)",
+            Metric::MpeCorrespondence => "correspondence error(mm)",
+            Metric::VoxelError => "myocardium voxel error(mm)",
+            Metric::SegmentAgreement => "AHA segment agreement",
+            Metric::TerritoryAgreement => "coronary territory agreement",
             Metric::Dice => "Dice SPECT myocardium on CTA",
             Metric::Time => "fine registration time(s)",
         }
@@ -102,7 +141,10 @@ impl Metric {
             Metric::Ae => "AE (DEG)",
             Metric::Mge => "MGE (MM)",
             Metric::Gce => "GCE (MM)",
-            Metric::MpeCorrespondence => "MPE VS TRUE PARTNERS (MM)",
+            Metric::MpeCorrespondence => "CORRESPONDENCE ERROR (MM)",
+            Metric::VoxelError => "MYOCARDIUM VOXEL ERROR (MM)",
+            Metric::SegmentAgreement => "AHA SEGMENT AGREEMENT",
+            Metric::TerritoryAgreement => "CORONARY TERRITORY AGREEMENT",
             Metric::Dice => "DICE OF SPECT MYOCARDIUM ON CTA",
             Metric::Time => "FINE REGISTRATION TIME (S)",
         }
@@ -117,6 +159,9 @@ impl Metric {
             Metric::Mge => "mge",
             Metric::Gce => "gce",
             Metric::MpeCorrespondence => "mpe_correspondence",
+            Metric::VoxelError => "voxel_error",
+            Metric::SegmentAgreement => "segment_agreement",
+            Metric::TerritoryAgreement => "territory_agreement",
             Metric::Dice => "dice",
             Metric::Time => "time",
         }
@@ -124,7 +169,10 @@ impl Metric {
 
     /// Whether a larger value is better (Dice) rather than smaller.
     pub fn higher_is_better(self) -> bool {
-        matches!(self, Metric::Dice)
+        matches!(
+            self,
+            Metric::Dice | Metric::SegmentAgreement | Metric::TerritoryAgreement
+        )
     }
 
     /// The figure in `row`.
@@ -136,6 +184,9 @@ impl Metric {
             Metric::Mge => row.mge_mm,
             Metric::Gce => row.gce_mm,
             Metric::MpeCorrespondence => row.mpe_correspondence_mm,
+            Metric::VoxelError => row.voxel_error_mm,
+            Metric::SegmentAgreement => row.segment_agreement,
+            Metric::TerritoryAgreement => row.territory_agreement,
             Metric::Dice => row.dice,
             Metric::Time => row.fine_s,
         }
@@ -143,7 +194,7 @@ impl Metric {
 }
 
 /// Column names of `results.csv`, in order.
-pub const CSV_HEADER: [&str; 15] = [
+pub const CSV_HEADER: [&str; 27] = [
     "case",
     "seed",
     "method",
@@ -155,6 +206,18 @@ pub const CSV_HEADER: [&str; 15] = [
     "gce_mm",
     "mpe_correspondence_mm",
     "dice",
+    "voxel_error_mm",
+    "voxel_error_p90_mm",
+    "segment_agreement",
+    "territory_agreement",
+    "needs_review",
+    "review_reasons",
+    "qa_surface_mm",
+    "qa_landmark_mm",
+    "qa_coarse_fine_mm",
+    "qa_roll_best_deg",
+    "qa_roll_gain",
+    "qa_roll_margin",
     "fine_s",
     "coarse_s",
     "segmentation_s",
@@ -194,6 +257,18 @@ pub fn to_csv(rows: &[ResultRow]) -> String {
             number(r.gce_mm),
             number(r.mpe_correspondence_mm),
             number(r.dice),
+            number(r.voxel_error_mm),
+            number(r.voxel_error_p90_mm),
+            number(r.segment_agreement),
+            number(r.territory_agreement),
+            r.needs_review.map(|b| b.to_string()).unwrap_or_default(),
+            quote(r.review_reasons.as_deref().unwrap_or("")),
+            number(r.qa_surface_mm),
+            number(r.qa_landmark_mm),
+            number(r.qa_coarse_fine_mm),
+            number(r.qa_roll_best_deg),
+            number(r.qa_roll_gain),
+            number(r.qa_roll_margin),
             number(r.fine_s),
             number(r.coarse_s),
             number(r.segmentation_s),
@@ -265,14 +340,18 @@ pub fn from_csv(text: &str) -> Result<Vec<ResultRow>, EvaluationError> {
     let Some(header) = recs.first() else {
         return Err(bad(1, "empty file".into()));
     };
-    // files written before `mpe_surface_mm` existed read with it missing
-    let legacy: Vec<&str> = CSV_HEADER
-        .iter()
-        .copied()
-        .filter(|&c| c != "mpe_surface_mm")
-        .collect();
+    // files written before a column existed read with it missing: every
+    // name must be known, in the writer's order, and the first columns present
     let names: Vec<&str> = header.iter().map(String::as_str).collect();
-    if names != CSV_HEADER && names != legacy {
+    let positions: Option<Vec<usize>> = names
+        .iter()
+        .map(|n| CSV_HEADER.iter().position(|c| c == n))
+        .collect();
+    let in_order = positions
+        .as_ref()
+        .is_some_and(|p| p.windows(2).all(|w| w[0] < w[1]));
+    let required = ["case", "seed", "method", "coarse", "mpe_mm", "ae_deg", "error"];
+    if !in_order || !required.iter().all(|r| names.contains(r)) {
         return Err(bad(1, format!("header is not {}", CSV_HEADER.join(","))));
     }
     let column = |name: &str| names.iter().position(|&c| c == name);
@@ -315,6 +394,25 @@ pub fn from_csv(text: &str) -> Result<Vec<ResultRow>, EvaluationError> {
             gce_mm: num("gce_mm")?,
             mpe_correspondence_mm: num("mpe_correspondence_mm")?,
             dice: num("dice")?,
+            voxel_error_mm: num("voxel_error_mm")?,
+            voxel_error_p90_mm: num("voxel_error_p90_mm")?,
+            segment_agreement: num("segment_agreement")?,
+            territory_agreement: num("territory_agreement")?,
+            needs_review: match text("needs_review") {
+                "" => None,
+                t => Some(t.parse().map_err(|_| {
+                    bad(line, format!("needs_review is not true/false: {t:?}"))
+                })?),
+            },
+            review_reasons: Some(text("review_reasons"))
+                .filter(|e| !e.is_empty())
+                .map(str::to_string),
+            qa_surface_mm: num("qa_surface_mm")?,
+            qa_landmark_mm: num("qa_landmark_mm")?,
+            qa_coarse_fine_mm: num("qa_coarse_fine_mm")?,
+            qa_roll_best_deg: num("qa_roll_best_deg")?,
+            qa_roll_gain: num("qa_roll_gain")?,
+            qa_roll_margin: num("qa_roll_margin")?,
             fine_s: num("fine_s")?,
             coarse_s: num("coarse_s")?,
             segmentation_s: num("segmentation_s")?,
@@ -347,6 +445,12 @@ pub(crate) mod tests {
             coarse_s: coarse.then_some(0.5),
             segmentation_s: Some(4.0),
             error: None,
+            voxel_error_mm: Some(1.5),
+            voxel_error_p90_mm: Some(2.5),
+            segment_agreement: Some(0.95),
+            territory_agreement: Some(0.98),
+            needs_review: Some(false),
+            ..Default::default()
         }
     }
 
@@ -355,6 +459,9 @@ pub(crate) mod tests {
         let mut a = row("case_000", "bcpd++", true, 0.1 + 0.2);
         a.mpe_mm = Some(std::f64::consts::PI);
         let mut b = row("case,\"odd\"", "icp", false, 91.5);
+        b.needs_review = Some(true);
+        b.review_reasons = Some("roll_off_peak;roll_ambiguous".into());
+        b.qa_roll_best_deg = Some(-20.0);
         b.mge_mm = None;
         b.dice = None;
         b.error = Some("landmarks: no LV/RV contact, \"cta\"\nsecond line".into());
@@ -373,6 +480,20 @@ pub(crate) mod tests {
             .replace(",1.25,0.75,", ",1.25,");
         r.mpe_surface_mm = None;
         assert_eq!(from_csv(&text).unwrap(), vec![r]);
+    }
+
+    /// The committed CSVs of docs/evaluation (no voxel, territory or QA
+    /// columns) still read, with those figures missing.
+    #[test]
+    fn csv_written_before_the_territory_and_qa_columns_reads_with_them_missing() {
+        let old = "case,seed,method,coarse,mpe_mm,mpe_surface_mm,ae_deg,mge_mm,gce_mm,mpe_correspondence_mm,dice,fine_s,coarse_s,segmentation_s,error\n\
+                   case_000,1,icp,true,1.5,0.5,2.0,3.0,1.0,4.0,0.8,0.1,0.2,3.0,\n";
+        let rows = from_csv(old).unwrap();
+        assert_eq!(rows[0].mpe_correspondence_mm, Some(4.0));
+        assert_eq!((rows[0].voxel_error_mm, rows[0].needs_review), (None, None));
+        // a column out of the writer's order is refused
+        let swapped = old.replacen("mpe_mm,mpe_surface_mm", "mpe_surface_mm,mpe_mm", 1);
+        assert!(from_csv(&swapped).is_err());
     }
 
     #[test]

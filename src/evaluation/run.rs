@@ -5,13 +5,15 @@ use super::case::{CaseData, CohortCase};
 use super::dice::{dice_of_sorted, pulled_label_voxels};
 use super::results::ResultRow;
 use crate::cancel::CancelFlag;
-use crate::metrics::PaperMetrics;
+use crate::metrics::{myocardium_agreement, PaperMetrics};
 use crate::pipeline::automatic::{
-    fine_source, fine_target, landmarks_and_coarse, method_after_coarse, register_fine, segment,
-    CoarseStage,
+    fine_source, fine_target, fit_quality, landmarks_and_coarse, method_after_coarse,
+    register_fine, segment, CoarseStage, Segmented,
 };
+use crate::pipeline::qa;
 use crate::pipeline::LandmarkStageParams;
-use crate::registration::{Method, Similarity};
+use crate::registration::{Method, Similarity, Transform};
+use nalgebra::Point3;
 use crate::segmentation::{ModelPool, Models, SurfaceOptions, SPECT_LV_LABEL};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -89,12 +91,99 @@ fn empty_row(name: &str, seed: u64, method: &Method, coarse: bool) -> ResultRow 
         ae_deg: None,
         mge_mm: None,
         gce_mm: None,
-        mpe_correspondence_mm: None,
-        dice: None,
-        fine_s: None,
-        coarse_s: None,
-        segmentation_s: None,
-        error: None,
+        ..Default::default()
+    }
+}
+
+/// Method name of the rows that score the coarse similarity alone.
+pub const COARSE_ONLY: &str = "coarse";
+
+/// Scores the SPECT → CTA map `map` against the case's truth into `row`:
+/// the paper's figures, the correspondence error over the whole truth
+/// epicardium, and the displacement / segment / territory figures on the
+/// true myocardium. A failure is recorded in `row.error`.
+fn score(row: &mut ResultRow, case: &CaseData, map: &Transform) {
+    let truth = case.points.metric_truth();
+    match PaperMetrics::evaluate(&truth, |q| map.apply(q)) {
+        Ok(m) => {
+            row.mpe_mm = Some(m.mpe_mm);
+            row.mpe_surface_mm = Some(m.mpe_surface_mm);
+            row.ae_deg = Some(m.ae_deg);
+            row.mge_mm = Some(m.mge_mm);
+            row.gce_mm = Some(m.gce_mm);
+            row.mpe_correspondence_mm = m.mpe_correspondence_mm;
+        }
+        Err(e) => row.error = Some(format!("metrics: {e}")),
+    }
+    let true_map = &case.true_spect_to_cta;
+    let estimated = |x: &Point3<f64>| map.apply_inverse(x).ok();
+    let true_inverse = |x: &Point3<f64>| true_map.apply_inverse(x).ok();
+    match myocardium_agreement(
+        &case.aha,
+        &case.myocardium,
+        &estimated,
+        &true_inverse,
+        &|y| true_map.apply(y),
+    ) {
+        Ok(a) => {
+            row.voxel_error_mm = Some(a.displacement_mean_mm).filter(|v| v.is_finite());
+            row.voxel_error_p90_mm = Some(a.displacement_p90_mm).filter(|v| v.is_finite());
+            row.segment_agreement = Some(a.segment_agreement);
+            row.territory_agreement = Some(a.territory_agreement);
+        }
+        Err(e) => row.error = Some(format!("myocardium metrics: {e}")),
+    }
+}
+
+/// Fills the QA columns of a coarse row from the truth-free verdict.
+#[allow(clippy::too_many_arguments)]
+fn review(
+    row: &mut ResultRow,
+    case: &CaseData,
+    segmented: &Segmented,
+    stage: &CoarseStage,
+    source: &[Point3<f64>],
+    target: &[Point3<f64>],
+    map: &Transform,
+) {
+    let fit = match fit_quality(map, source, target, Some(stage)) {
+        Ok(f) => f,
+        Err(e) => {
+            row.error = Some(format!("QA: {e}"));
+            return;
+        }
+    };
+    let r = qa::assess(
+        &qa::QaInputs {
+            segmented,
+            cta: &case.cta,
+            spect: &case.spect,
+            source,
+            stage: Some(stage),
+            axis: Some(&stage.cta.long_axis),
+            spect_to_cta: map,
+            fit: &fit,
+            methods_difference_mm: None,
+        },
+        &qa::Thresholds::DEFAULT,
+    );
+    row.needs_review = Some(r.needs_review);
+    row.review_reasons = Some(
+        r.review_reasons
+            .iter()
+            .map(|x| x.name())
+            .collect::<Vec<_>>()
+            .join(";"),
+    )
+    .filter(|s| !s.is_empty());
+    let c = &r.confidence;
+    row.qa_surface_mm = Some(c.surface_residual_mean_mm);
+    row.qa_landmark_mm = c.landmark_residual_mm;
+    row.qa_coarse_fine_mm = c.coarse_fine_difference_mm;
+    if let Some(p) = &c.roll {
+        row.qa_roll_best_deg = Some(p.best_offset_deg);
+        row.qa_roll_gain = Some(p.gain_at_best);
+        row.qa_roll_margin = Some(p.peak_margin);
     }
 }
 
@@ -106,6 +195,16 @@ fn failed_rows(
     error: &str,
 ) -> Vec<ResultRow> {
     let mut rows = Vec::new();
+    if settings.with_coarse {
+        rows.push(ResultRow {
+            case: name.to_string(),
+            seed,
+            method: COARSE_ONLY.into(),
+            coarse: true,
+            error: Some(error.to_string()),
+            ..Default::default()
+        });
+    }
     for method in &settings.methods {
         for coarse in settings.coarse_settings() {
             let mut r = empty_row(name, seed, method, coarse);
@@ -163,10 +262,30 @@ pub fn evaluate_case(
             cancel,
         )
     });
-    let truth = case.points.metric_truth();
     // the CTA LV epicardium without its valve-plane lid, as the service registers onto
     let target = fine_target(&segmented, &settings.landmarks);
     let mut rows = Vec::new();
+    if let Some(stage) = &stage {
+        let mut row = ResultRow {
+            case: case.name.clone(),
+            seed,
+            method: COARSE_ONLY.into(),
+            coarse: true,
+            segmentation_s: Some(segmentation_s),
+            coarse_s: Some(coarse_s),
+            ..Default::default()
+        };
+        match stage {
+            Ok(s) => {
+                let map = Transform::linear(s.coarse.spect_to_cta.to_matrix());
+                score(&mut row, case, &map);
+                let source = fine_source(&segmented, Some(s));
+                review(&mut row, case, &segmented, s, source, &target, &map);
+            }
+            Err(e) => row.error = Some(e.clone()),
+        }
+        rows.push(row);
+    }
     for method in &settings.methods {
         for coarse in settings.coarse_settings() {
             let mut row = empty_row(&case.name, seed, method, coarse);
@@ -199,16 +318,9 @@ pub fn evaluate_case(
                 }
             };
             let map = &fine.spect_to_cta;
-            match PaperMetrics::evaluate(&truth, |q| map.apply(q)) {
-                Ok(m) => {
-                    row.mpe_mm = Some(m.mpe_mm);
-                    row.mpe_surface_mm = Some(m.mpe_surface_mm);
-                    row.ae_deg = Some(m.ae_deg);
-                    row.mge_mm = Some(m.mge_mm);
-                    row.gce_mm = Some(m.gce_mm);
-                    row.mpe_correspondence_mm = m.mpe_correspondence_mm;
-                }
-                Err(e) => row.error = Some(format!("metrics: {e}")),
+            score(&mut row, case, map);
+            if let Some(s) = stage_ok {
+                review(&mut row, case, &segmented, s, source, &target, map);
             }
             match &truth_mask {
                 Some(Ok(truth_voxels)) => {

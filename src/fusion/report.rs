@@ -79,6 +79,19 @@ pub struct Report {
     pub parameters: serde_json::Value,
     /// Free-text remarks (fallbacks taken, warnings).
     pub notes: Vec<String>,
+    /// The QA verdict, shown first; `None` where there is none (`scanner`, `manual`).
+    pub review: Option<ReviewBanner>,
+}
+
+/// The QA verdict as `report.html` shows it, above everything else.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ReviewBanner {
+    /// Whether a person should check the registration before use.
+    pub needs_review: bool,
+    /// Why, in words.
+    pub reasons: Vec<String>,
+    /// The signals, as (name, value) rows.
+    pub signals: Vec<(String, String)>,
 }
 
 /// Escapes text for HTML element content and attribute values.
@@ -127,6 +140,33 @@ impl Report {
             escape(&self.method),
             escape(&self.generated_at)
         );
+        if let Some(r) = &self.review {
+            let (colour, verdict) = if r.needs_review {
+                ("#fde2e1;border:3px solid #c0392b", "NEEDS REVIEW: check the registration before reading territories off the fusion")
+            } else {
+                ("#e3f6e5;border:2px solid #2e7d32", "No QA flag raised")
+            };
+            let _ = write!(
+                h,
+                "<div id=\"review\" style=\"background:{colour};padding:1em;margin:1em 0\"><h2>Registration QA: {}</h2>\n",
+                escape(verdict)
+            );
+            if !r.reasons.is_empty() {
+                h.push_str("<ul>\n");
+                for reason in &r.reasons {
+                    let _ = writeln!(h, "<li><b>{}</b></li>", escape(reason));
+                }
+                h.push_str("</ul>\n");
+            }
+            if !r.signals.is_empty() {
+                h.push_str("<table><tr><th>Signal</th><th>Value</th></tr>\n");
+                for (name, value) in &r.signals {
+                    let _ = writeln!(h, "<tr><td>{}</td><td>{}</td></tr>", escape(name), escape(value));
+                }
+                h.push_str("</table>\n");
+            }
+            h.push_str("</div>\n");
+        }
         if !self.figures.is_empty() {
             h.push_str("<h2>Pictures</h2>\n");
             for f in &self.figures {
@@ -264,7 +304,26 @@ mod tests {
             segments: vec![],
             parameters: serde_json::json!({"beta": 2.0, "note": "a<b"}),
             notes: vec!["coarse stage fell back to PCA".into()],
+            review: None,
         }
+    }
+
+    /// The QA verdict comes before the pictures, with its reasons escaped.
+    #[test]
+    fn a_flagged_job_shows_its_review_banner_first() {
+        let mut r = report();
+        assert!(!r.to_html().contains("id=\"review\""));
+        r.review = Some(ReviewBanner {
+            needs_review: true,
+            reasons: vec!["roll <off> peak".into()],
+            signals: vec![("roll best offset".into(), "20°".into())],
+        });
+        let html = r.to_html();
+        let banner = html.find("id=\"review\"").unwrap();
+        assert!(banner < html.find("<h2>Pictures</h2>").unwrap());
+        assert!(html.contains("NEEDS REVIEW") && html.contains("roll &lt;off&gt; peak"));
+        r.review = Some(ReviewBanner::default());
+        assert!(r.to_html().contains("No QA flag raised"));
     }
 
     #[test]

@@ -14,6 +14,7 @@ use super::JobState;
 use crate::cancel::CancelFlag;
 use crate::config::Config;
 use crate::imaging::LoadOptions;
+use crate::pipeline::qa::ReviewReason;
 use crate::pipeline::{JobSpec, PipelineError, PipelineOutput, PipelineRequest, Progress};
 use crate::store::artifacts::ArtifactRecord;
 use crate::store::blobs::{fsync_dir, sha256_file};
@@ -289,6 +290,20 @@ impl JobSystem {
 
         let end = self.run_attempt(&job, &lease, &running).await;
         let released = matches!(end, Some(AttemptEnd::Released));
+        // the QA flags are counted once the success is recorded
+        let flagged: Option<Vec<ReviewReason>> = match &end {
+            Some(AttemptEnd::Succeeded {
+                review: Some(r), ..
+            }) => Some(
+                r["review_reasons"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|v| v.as_str().and_then(ReviewReason::from_name))
+                    .collect(),
+            ),
+            _ => None,
+        };
         let mut outcome = "lease_lost";
         if let Some(end) = end {
             match self.store.finish_attempt(&lease, end, now_ms()).await {
@@ -308,6 +323,9 @@ impl JobSystem {
             }
         }
         self.metrics.observe_job_outcome(outcome);
+        if let (Some(reasons), "succeeded") = (&flagged, outcome) {
+            self.metrics.observe_review(reasons);
+        }
         if outcome != "succeeded" {
             let work = self.store.layout().job_work_dir(id, lease.attempt);
             let _ = tokio::task::spawn_blocking(move || std::fs::remove_dir_all(work)).await;
@@ -492,6 +510,10 @@ impl JobSystem {
                 match published {
                     Ok((artifacts, output)) => Some(AttemptEnd::Succeeded {
                         artifacts,
+                        review: output
+                            .review
+                            .as_ref()
+                            .and_then(|r| serde_json::to_value(r).ok()),
                         metrics: output
                             .metrics
                             .into_iter()

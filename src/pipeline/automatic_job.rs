@@ -7,7 +7,7 @@ use super::clock::StageClock;
 use super::job_report::{Comparison, MethodSummary, TransformDifference};
 use super::source::{AutomaticParts, Registered};
 use super::spec::{AutomaticSpec, MethodName};
-use super::{stage, Metric, PipelineError};
+use super::{qa, stage, Metric, PipelineError};
 use crate::cancel::CancelFlag;
 use crate::imaging::Volume;
 use crate::phantom::Truth;
@@ -120,6 +120,25 @@ fn coarse_metrics(
     Ok(metrics)
 }
 
+/// The QA signals as job metrics (`qa.*`), so that they are stored and
+/// listed with the others.
+fn review_metrics(review: &qa::Review, out: &mut Vec<Metric>) {
+    let c = &review.confidence;
+    let mut push = |name: &str, value: Option<f64>, unit: &str| {
+        if let Some(v) = value.filter(|v| v.is_finite()) {
+            out.push(Metric::new(format!("qa.{name}"), v, unit));
+        }
+    };
+    push("needs_review", Some(f64::from(u8::from(review.needs_review))), "1");
+    push("coarse_fine_difference", c.coarse_fine_difference_mm, "mm");
+    push("methods_difference", c.methods_difference_mm, "mm");
+    if let Some(r) = &c.roll {
+        push("roll_best_offset", Some(r.best_offset_deg), "deg");
+        push("roll_gain_at_best", Some(r.gain_at_best), "1");
+        push("roll_peak_margin", Some(r.peak_margin), "1");
+    }
+}
+
 /// Runs the automatic stages up to the fused map (see the module docs).
 pub(super) fn transform(
     clock: &mut StageClock<'_>,
@@ -228,7 +247,33 @@ pub(super) fn transform(
         }
     }
 
+    // QA without ground truth: every automatic job says whether to review it
+    let review = main_summary.fit.as_ref().map(|fit| {
+        let methods_difference_mm = comparisons
+            .iter()
+            .filter_map(|c| c.difference.max_difference_mm)
+            .reduce(f64::max);
+        qa::assess(
+            &qa::QaInputs {
+                segmented: &segmented,
+                cta,
+                spect,
+                source: automatic::fine_source(&segmented, landmarks_stage.as_ref()),
+                stage: landmarks_stage.as_ref(),
+                axis: cta_landmarks.as_ref().map(|c| &c.long_axis),
+                spect_to_cta: &main.spect_to_cta,
+                fit,
+                methods_difference_mm,
+            },
+            &qa::Thresholds::DEFAULT,
+        )
+    });
+    if let Some(r) = &review {
+        review_metrics(r, &mut metrics);
+    }
+
     Ok(Registered {
+        review,
         method: MethodName::of_registration(&main.method),
         initial: Some(main.initial),
         own: main.fine.transform.clone(),

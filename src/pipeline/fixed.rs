@@ -37,6 +37,7 @@ pub(super) fn transform(
         notes: Vec::new(),
         metrics: Vec::new(),
         automatic: None,
+        review: None,
     }
 }
 

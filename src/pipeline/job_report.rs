@@ -23,7 +23,7 @@ use super::automatic::FitQuality;
 
 /// Version of the `report.json` schema; raised on every change that can
 /// break a reader (a field removed, renamed or retyped).
-pub const REPORT_SCHEMA_VERSION: u32 = 1;
+pub const REPORT_SCHEMA_VERSION: u32 = 2;
 
 /// Where `cardiofuse openapi` writes the schema, relative to the repository root.
 pub const REPORT_SCHEMA_PATH: &str = "openapi/report.schema.json";
@@ -70,6 +70,15 @@ pub struct JobReport {
     /// `null` without one.
     #[schema(value_type = Option<Vec<Object>>)]
     pub polar_map: Option<Vec<crate::fusion::polar_map::TerritoryUptake>>,
+    /// Automatic methods: whether a person should check the registration
+    /// before use (QA without ground truth, docs/registration.md); `null`
+    /// for `scanner` and `manual`.
+    pub needs_review: Option<bool>,
+    /// Why it needs review (empty when it does not, and for `scanner` and `manual`).
+    pub review_reasons: Vec<super::qa::ReviewReason>,
+    /// The truth-free signals `needs_review` was drawn from; `null` for
+    /// `scanner` and `manual`.
+    pub confidence: Option<super::qa::Confidence>,
     /// Remarks: fallbacks taken, missing pictures, warnings.
     pub notes: Vec<String>,
     /// The artifacts of the job, this file last.

@@ -408,6 +408,7 @@ pub(super) fn write(
             })
             .unwrap_or(serde_json::Value::Null),
         notes: notes.clone(),
+        review: registered.review.as_ref().map(super::qa::Review::banner),
     }
     .to_html();
     out.bytes(
@@ -454,6 +455,13 @@ pub(super) fn write(
             inverse_consistency: f.inverse_consistency,
         },
         polar_map: polar.map(|m| m.territories),
+        needs_review: registered.review.as_ref().map(|r| r.needs_review),
+        review_reasons: registered
+            .review
+            .as_ref()
+            .map(|r| r.review_reasons.clone())
+            .unwrap_or_default(),
+        confidence: registered.review.as_ref().map(|r| r.confidence.clone()),
         notes,
         artifacts,
     };
@@ -463,6 +471,7 @@ pub(super) fn write(
         artifacts: out.files,
         stage_seconds: seconds,
         metrics,
+        review: registered.review,
     })
 }
 

@@ -37,6 +37,8 @@ pub(super) struct Registered {
     pub metrics: Vec<Metric>,
     /// What the automatic stages found (`None` for `scanner` and `manual`).
     pub automatic: Option<Box<AutomaticParts>>,
+    /// QA without ground truth (`None` for `scanner` and `manual`).
+    pub review: Option<super::qa::Review>,
 }
 
 /// The automatic stages' findings the writer turns into artifacts.

@@ -2,6 +2,7 @@
 
 use super::error::Problem;
 use crate::jobs::JobState;
+use crate::pipeline::qa::{Confidence, Review, ReviewReason};
 use crate::pipeline::{JobOptions, JobSpec};
 use crate::store::artifacts::ArtifactRecord;
 use crate::store::clock::rfc3339;
@@ -264,6 +265,13 @@ pub struct Job {
     pub stage_timings: Vec<StageTiming>,
     /// Recorded figures (stage timings, overlap, later accuracy).
     pub metrics: Vec<Metric>,
+    /// Automatic methods, once succeeded: whether a person should check the
+    /// registration before use (QA without ground truth); `null` otherwise.
+    pub needs_review: Option<bool>,
+    /// Why it needs review (empty when it does not, or before it succeeded).
+    pub review_reasons: Vec<ReviewReason>,
+    /// The truth-free signals the verdict was drawn from; `null` with no verdict.
+    pub confidence: Option<Confidence>,
     /// Why it failed (problem object), or the last retried failure.
     pub error: Option<Problem>,
     /// RFC 3339.
@@ -300,6 +308,10 @@ impl Job {
             })
             .collect();
         let id = j.id;
+        let review: Option<Review> = j
+            .review
+            .as_ref()
+            .and_then(|r| serde_json::from_value(r.clone()).ok());
         Job {
             id,
             cta_study_id: j.cta_study_id,
@@ -320,6 +332,12 @@ impl Job {
                     unit: m.unit,
                 })
                 .collect(),
+            needs_review: review.as_ref().map(|r| r.needs_review),
+            review_reasons: review
+                .as_ref()
+                .map(|r| r.review_reasons.clone())
+                .unwrap_or_default(),
+            confidence: review.map(|r| r.confidence),
             error: j.error.and_then(|e| serde_json::from_value(e).ok()),
             created_at: rfc3339(j.created_at),
             started_at: j.started_at.map(rfc3339),

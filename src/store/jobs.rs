@@ -55,6 +55,8 @@ pub struct JobRecord {
     pub finished_at: Option<i64>,
     /// Last change, Unix ms.
     pub updated_at: i64,
+    /// QA verdict of a succeeded automatic job (`{needs_review, review_reasons, confidence}`).
+    pub review: Option<serde_json::Value>,
 }
 
 #[derive(sqlx::FromRow)]
@@ -79,6 +81,7 @@ struct JobRow {
     started_at: Option<i64>,
     finished_at: Option<i64>,
     updated_at: i64,
+    review: Option<String>,
 }
 
 fn uuid_column(name: &str, s: &str) -> Result<Uuid, StoreError> {
@@ -114,11 +117,16 @@ impl TryFrom<JobRow> for JobRecord {
             started_at: r.started_at,
             finished_at: r.finished_at,
             updated_at: r.updated_at,
+            review: r
+                .review
+                .as_deref()
+                .map(|e| from_json("review", e))
+                .transpose()?,
         })
     }
 }
 
-const SELECT_JOB: &str = "SELECT id, cta_study_id, spect_study_id, request, request_sha256, idempotency_key, state, stage, progress, attempts, max_attempts, run_at, lease_owner, lease_expires_at, cancel_requested, error, created_at, started_at, finished_at, updated_at FROM jobs";
+const SELECT_JOB: &str = "SELECT id, cta_study_id, spect_study_id, request, request_sha256, idempotency_key, state, stage, progress, attempts, max_attempts, run_at, lease_owner, lease_expires_at, cancel_requested, error, created_at, started_at, finished_at, updated_at, review FROM jobs";
 
 /// One row of a job's history (what SSE streams).
 #[derive(Debug, Clone, PartialEq)]
@@ -256,6 +264,8 @@ pub enum AttemptEnd {
         artifacts: Vec<ArtifactRecord>,
         /// Metrics to record.
         metrics: Vec<JobMetric>,
+        /// QA verdict to record (automatic methods).
+        review: Option<serde_json::Value>,
     },
     /// Failed for good (`error` is a problem object).
     Failed {
@@ -726,7 +736,17 @@ impl Store {
         .bind(now)
         .execute(&mut *tx)
         .await?;
-        if let AttemptEnd::Succeeded { artifacts, metrics } = &end {
+        if let AttemptEnd::Succeeded {
+            artifacts,
+            metrics,
+            review,
+        } = &end
+        {
+            sqlx::query("UPDATE jobs SET review = ?2 WHERE id = ?1")
+                .bind(&id)
+                .bind(review.as_ref().map(|r| r.to_string()))
+                .execute(&mut *tx)
+                .await?;
             sqlx::query("DELETE FROM artifacts WHERE job_id = ?1")
                 .bind(&id)
                 .execute(&mut *tx)

@@ -6,6 +6,7 @@
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
+use crate::pipeline::qa::ReviewReason;
 use std::sync::Mutex;
 
 /// Upper bounds (s) of the stage duration histogram buckets.
@@ -26,6 +27,16 @@ pub struct Registry {
     http_requests: Mutex<BTreeMap<(String, String, u16), u64>>,
     stage_seconds: Mutex<BTreeMap<String, Histogram>>,
     job_outcomes: Mutex<BTreeMap<String, u64>>,
+    /// Succeeded automatic jobs by verdict, and flagged ones by reason
+    /// (indexed by [`ReviewReason::ALL`]: a closed label set).
+    reviews: Mutex<ReviewCounts>,
+}
+
+#[derive(Debug, Default)]
+struct ReviewCounts {
+    assessed: u64,
+    flagged: u64,
+    by_reason: [u64; ReviewReason::ALL.len()],
 }
 
 /// Escapes a label value for the text format.
@@ -64,6 +75,21 @@ impl Registry {
     pub fn observe_job_outcome(&self, outcome: &str) {
         let mut m = self.job_outcomes.lock().unwrap_or_else(|e| e.into_inner());
         *m.entry(outcome.to_owned()).or_insert(0) += 1;
+    }
+
+    /// Counts one succeeded automatic job's QA verdict: flagged when
+    /// `reasons` is not empty, once under each reason.
+    pub fn observe_review(&self, reasons: &[ReviewReason]) {
+        let mut r = self.reviews.lock().unwrap_or_else(|e| e.into_inner());
+        r.assessed += 1;
+        if !reasons.is_empty() {
+            r.flagged += 1;
+        }
+        for reason in reasons {
+            if let Some(i) = ReviewReason::ALL.iter().position(|x| x == reason) {
+                r.by_reason[i] += 1;
+            }
+        }
     }
 
     /// The registry's families in Prometheus text exposition format 0.0.4.
@@ -129,6 +155,28 @@ impl Registry {
                 label(outcome)
             );
         }
+        let r = self.reviews.lock().unwrap_or_else(|e| e.into_inner());
+        out.push_str("# HELP cardiofuse_jobs_assessed_total Succeeded automatic jobs by QA verdict.\n");
+        out.push_str("# TYPE cardiofuse_jobs_assessed_total counter\n");
+        let _ = writeln!(
+            out,
+            "cardiofuse_jobs_assessed_total{{needs_review=\"true\"}} {}",
+            r.flagged
+        );
+        let _ = writeln!(
+            out,
+            "cardiofuse_jobs_assessed_total{{needs_review=\"false\"}} {}",
+            r.assessed - r.flagged
+        );
+        out.push_str("# HELP cardiofuse_jobs_flagged_total Jobs flagged for review, by reason (a job can have several).\n");
+        out.push_str("# TYPE cardiofuse_jobs_flagged_total counter\n");
+        for (reason, n) in ReviewReason::ALL.iter().zip(r.by_reason) {
+            let _ = writeln!(
+                out,
+                "cardiofuse_jobs_flagged_total{{reason=\"{}\"}} {n}",
+                reason.name()
+            );
+        }
         out
     }
 }
@@ -149,6 +197,27 @@ mod tests {
         assert!(text.contains("stage=\"resample\",le=\"5\"} 2"));
         assert!(text.contains("stage=\"resample\",le=\"+Inf\"} 3"));
         assert!(text.contains("cardiofuse_stage_duration_seconds_count{stage=\"resample\"} 3"));
+    }
+
+    /// Every reason is always exposed (a closed label set, zero until seen).
+    #[test]
+    fn flagged_jobs_are_counted_by_reason_over_a_closed_label_set() {
+        let r = Registry::default();
+        let text = r.render();
+        for reason in ReviewReason::ALL {
+            assert!(text.contains(&format!(
+                "cardiofuse_jobs_flagged_total{{reason=\"{}\"}} 0",
+                reason.name()
+            )));
+        }
+        r.observe_review(&[ReviewReason::RollOffPeak, ReviewReason::RollAmbiguous]);
+        r.observe_review(&[ReviewReason::RollOffPeak]);
+        r.observe_review(&[]);
+        let text = r.render();
+        assert!(text.contains("cardiofuse_jobs_flagged_total{reason=\"roll_off_peak\"} 2"));
+        assert!(text.contains("cardiofuse_jobs_flagged_total{reason=\"roll_ambiguous\"} 1"));
+        assert!(text.contains("cardiofuse_jobs_assessed_total{needs_review=\"true\"} 2"));
+        assert!(text.contains("cardiofuse_jobs_assessed_total{needs_review=\"false\"} 1"));
     }
 
     #[test]
