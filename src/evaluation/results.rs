@@ -58,10 +58,12 @@ pub struct ResultRow {
     pub qa_coarse_fine_mm: Option<f64>,
     /// QA signal: roll of best uptake/myocardium agreement (degrees).
     pub qa_roll_best_deg: Option<f64>,
-    /// QA signal: agreement gained at the best roll (R²).
+    /// QA signal: agreement gained at the best roll, relative to the best.
     pub qa_roll_gain: Option<f64>,
-    /// QA signal: agreement at 0° minus the best far roll (R²).
+    /// QA signal: agreement at 0° minus the best far roll, relative.
     pub qa_roll_margin: Option<f64>,
+    /// QA signal: R² of the SPECT counts on the CTA LV myocardium at 0°.
+    pub qa_lv_agreement: Option<f64>,
     /// Wall time of the fine registration (s).
     pub fine_s: Option<f64>,
     /// Wall time of landmarks + coarse registration of this case (s); the same
@@ -194,7 +196,7 @@ impl Metric {
 }
 
 /// Column names of `results.csv`, in order.
-pub const CSV_HEADER: [&str; 27] = [
+pub const CSV_HEADER: [&str; 28] = [
     "case",
     "seed",
     "method",
@@ -218,6 +220,7 @@ pub const CSV_HEADER: [&str; 27] = [
     "qa_roll_best_deg",
     "qa_roll_gain",
     "qa_roll_margin",
+    "qa_lv_agreement",
     "fine_s",
     "coarse_s",
     "segmentation_s",
@@ -269,6 +272,7 @@ pub fn to_csv(rows: &[ResultRow]) -> String {
             number(r.qa_roll_best_deg),
             number(r.qa_roll_gain),
             number(r.qa_roll_margin),
+            number(r.qa_lv_agreement),
             number(r.fine_s),
             number(r.coarse_s),
             number(r.segmentation_s),
@@ -413,6 +417,7 @@ pub fn from_csv(text: &str) -> Result<Vec<ResultRow>, EvaluationError> {
             qa_roll_best_deg: num("qa_roll_best_deg")?,
             qa_roll_gain: num("qa_roll_gain")?,
             qa_roll_margin: num("qa_roll_margin")?,
+            qa_lv_agreement: num("qa_lv_agreement")?,
             fine_s: num("fine_s")?,
             coarse_s: num("coarse_s")?,
             segmentation_s: num("segmentation_s")?,

@@ -184,6 +184,7 @@ fn review(
         row.qa_roll_best_deg = Some(p.best_offset_deg);
         row.qa_roll_gain = Some(p.gain_at_best);
         row.qa_roll_margin = Some(p.peak_margin);
+        row.qa_lv_agreement = Some(p.lv_agreement);
     }
 }
 

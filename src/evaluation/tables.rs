@@ -7,7 +7,8 @@ use super::stats::MeanSd;
 use std::fmt::Write as _;
 
 /// The paper's column order; methods not listed follow in their API-name order.
-pub const PAPER_ORDER: [&str; 7] = [
+pub const PAPER_ORDER: [&str; 8] = [
+    "coarse",
     "icp",
     "sicp",
     "cpd-rigid",
@@ -27,6 +28,7 @@ pub fn display_name(method: &str) -> String {
         "clureg" => "CluReg".into(),
         "ffd" => "FFD".into(),
         "bcpd++" => "BCPD++".into(),
+        "coarse" => "coarse only".into(),
         other => other.to_string(),
     }
 }
@@ -64,7 +66,7 @@ pub fn summary(rows: &[ResultRow], method: &str, coarse: bool, metric: Metric) -
 
 fn digits(metric: Metric) -> usize {
     match metric {
-        Metric::Dice => 3,
+        Metric::Dice | Metric::SegmentAgreement | Metric::TerritoryAgreement => 3,
         Metric::Time => 2,
         _ => 1,
     }
@@ -135,6 +137,150 @@ pub fn table(rows: &[ResultRow], coarse: bool, title: &str) -> String {
     out
 }
 
+/// Correspondence or voxel error (mm) above which a case counts as wrong.
+pub const WRONG_MM: f64 = 5.0;
+
+/// Segment or territory agreement below which a case counts as wrong.
+pub const WRONG_AGREEMENT: f64 = 0.9;
+
+/// `mean / median / p90 / max / n > 5 mm` of a millimetre figure over the
+/// rows, a failed row (figure missing) counting as infinitely wrong: in the
+/// count, the median, p90 and max (the mean is over the measured rows).
+pub fn error_cell(rows: &[&ResultRow], metric: Metric) -> String {
+    let mut v: Vec<f64> = rows
+        .iter()
+        .map(|r| metric.of(r).unwrap_or(f64::INFINITY))
+        .collect();
+    if v.is_empty() {
+        return "—".into();
+    }
+    v.sort_by(f64::total_cmp);
+    let measured: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    let q = |p: f64| {
+        let x = super::stats::quantile_sorted(&v, p).unwrap_or(f64::NAN);
+        if x.is_finite() {
+            format!("{x:.2}")
+        } else {
+            "∞".into()
+        }
+    };
+    let mean = MeanSd::of(&measured).map_or("—".into(), |m| format!("{:.2}", m.mean));
+    let wrong = v.iter().filter(|x| !(**x <= WRONG_MM)).count();
+    format!("{mean} / {} / {} / {} / {wrong}", q(0.5), q(0.9), q(1.0))
+}
+
+/// `mean / min / n < 90 %` of an agreement fraction (percent), a failed row
+/// counting as 0 % in the min and the count.
+pub fn agreement_cell(rows: &[&ResultRow], metric: Metric) -> String {
+    let v: Vec<f64> = rows.iter().map(|r| metric.of(r).unwrap_or(0.0)).collect();
+    if v.is_empty() {
+        return "—".into();
+    }
+    let measured: Vec<f64> = rows.iter().filter_map(|r| metric.of(r)).collect();
+    let mean = MeanSd::of(&measured).map_or("—".into(), |m| format!("{:.1}", 100.0 * m.mean));
+    let min = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let wrong = v.iter().filter(|x| **x < WRONG_AGREEMENT).count();
+    format!("{mean} / {:.1} / {wrong}", 100.0 * min)
+}
+
+/// The headline table: per setting and method, the figures a roll about the
+/// long axis shows in (correspondence error, myocardium voxel error,
+/// segment and territory agreement), every case counted, failures as wrong.
+pub fn headline_table(rows: &[ResultRow]) -> String {
+    let mut out = String::from(
+        "## Headline: errors a roll about the LV long axis shows in\n\n",
+    );
+    out.push_str(
+        "Per case: correspondence error = mean distance of the truth SPECT epicardium \
+         moved by the estimate to its true CTA partners; voxel error = mean \
+         |T̂⁻¹(x) − T⁻¹(x)| over the true CTA LV myocardium voxels; agreement = share of \
+         those voxels whose AHA segment (coronary territory) under the estimate is the \
+         truth's. Over the cases: mean (measured cases) / median / p90 / max / count \
+         > 5 mm, and mean / min / count < 90 %; a failed case counts as ∞ mm and 0 %.\n\n",
+    );
+    out.push_str(
+        "| setting | method | correspondence error (mm) | myocardium voxel error (mm) | \
+         AHA segment agreement (%) | coronary territory agreement (%) | cases / failed |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    let methods = methods_in(rows);
+    for coarse in [true, false] {
+        for m in &methods {
+            let of: Vec<&ResultRow> = rows
+                .iter()
+                .filter(|r| &r.method == m && r.coarse == coarse)
+                .collect();
+            if of.is_empty() {
+                continue;
+            }
+            let failed = of.iter().filter(|r| r.ae_deg.is_none()).count();
+            let setting = match (m.as_str(), coarse) {
+                (super::run::COARSE_ONLY, _) => "coarse only",
+                (_, true) => "coarse + fine",
+                (_, false) => "fine only",
+            };
+            let _ = writeln!(
+                out,
+                "| {setting} | {} | {} | {} | {} | {} | {} / {failed} |",
+                display_name(m),
+                error_cell(&of, Metric::MpeCorrespondence),
+                error_cell(&of, Metric::VoxelError),
+                agreement_cell(&of, Metric::SegmentAgreement),
+                agreement_cell(&of, Metric::TerritoryAgreement),
+                of.len()
+            );
+        }
+    }
+    out
+}
+
+/// The QA table: per method (coarse rows), how the truth-free flag covers
+/// the cases with correspondence error > 5 mm (recall) and how often it
+/// flags the others (false flags). Failed runs are listed apart: a failed
+/// job reports an error, not a verdict. Empty when no row has a verdict.
+pub fn review_table(rows: &[ResultRow]) -> String {
+    if !rows.iter().any(|r| r.needs_review.is_some()) {
+        return String::new();
+    }
+    let mut out = String::from(
+        "## Registration QA without ground truth\n\n\
+         Wrong: correspondence error > 5 mm. Recall: flagged wrong cases / wrong cases; \
+         false flags: flagged other cases / other cases.\n\n\
+         | method | wrong cases flagged (recall) | other cases flagged (false-flag rate) | \
+         failed runs |\n|---|---|---|---|\n",
+    );
+    for m in methods_in(rows) {
+        let of: Vec<&ResultRow> = rows.iter().filter(|r| r.method == m && r.coarse).collect();
+        let judged: Vec<(bool, bool)> = of
+            .iter()
+            .filter_map(|r| Some((r.mpe_correspondence_mm? > WRONG_MM, r.needs_review?)))
+            .collect();
+        if judged.is_empty() {
+            continue;
+        }
+        let wrong = judged.iter().filter(|j| j.0).count();
+        let caught = judged.iter().filter(|j| j.0 && j.1).count();
+        let good = judged.len() - wrong;
+        let false_flags = judged.iter().filter(|j| !j.0 && j.1).count();
+        let pct = |a: usize, b: usize| {
+            if b == 0 {
+                "—".to_string()
+            } else {
+                format!("{:.0} %", 100.0 * a as f64 / b as f64)
+            }
+        };
+        let _ = writeln!(
+            out,
+            "| {} | {caught} / {wrong} ({}) | {false_flags} / {good} ({}) | {} |",
+            display_name(&m),
+            pct(caught, wrong),
+            pct(false_flags, good),
+            of.len() - judged.len()
+        );
+    }
+    out
+}
+
 /// `tables.md`: both tables, the per-case stage times, and the failures.
 pub fn tables_markdown(rows: &[ResultRow], heading: &str) -> String {
     let mut cases: Vec<&str> = rows.iter().map(|r| r.case.as_str()).collect();
@@ -150,6 +296,13 @@ pub fn tables_markdown(rows: &[ResultRow], heading: &str) -> String {
          and the Dice.\n",
         cases.len()
     );
+    out.push_str(&headline_table(rows));
+    out.push('\n');
+    let review = review_table(rows);
+    if !review.is_empty() {
+        out.push_str(&review);
+        out.push('\n');
+    }
     let has = |coarse: bool| rows.iter().any(|r| r.coarse == coarse);
     if has(true) {
         out.push_str(&table(
@@ -243,6 +396,53 @@ mod tests {
             md.contains("| cases measured / failed | 2 / 0 | 2 / 0 |"),
             "{md}"
         );
+    }
+
+    /// A failed case is never dropped: it is the max and counts as wrong.
+    #[test]
+    fn headline_counts_a_failed_case_as_wrong_in_every_column() {
+        let mut rows: Vec<ResultRow> = [1.0, 2.0, 3.0, 6.0]
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                let mut r = row(&format!("c{i}"), "icp", true, 1.0);
+                r.mpe_correspondence_mm = Some(*e);
+                r.voxel_error_mm = Some(*e);
+                r.segment_agreement = Some(1.0 - e / 20.0);
+                r
+            })
+            .collect();
+        let mut failed = row("c9", "icp", true, 0.0);
+        failed.ae_deg = None;
+        failed.mpe_correspondence_mm = None;
+        failed.voxel_error_mm = None;
+        failed.segment_agreement = None;
+        failed.territory_agreement = None;
+        failed.error = Some("landmarks".into());
+        rows.push(failed);
+        let md = headline_table(&rows);
+        // mean of the 4 measured 3.00; median of 1,2,3,6,∞ is 3; p90 and max ∞; 2 wrong
+        assert!(md.contains("| coarse + fine | ICP | 3.00 / 3.00 / ∞ / ∞ / 2 | 3.00 / 3.00 / ∞ / ∞ / 2 |"), "{md}");
+        // segment: 95, 90, 85, 70 and a failure (0 %): mean 85.0, min 0.0, 3 below 90 %
+        assert!(md.contains("| 85.0 / 0.0 / 3 |"), "{md}");
+        assert!(md.contains("| 5 / 1 |"), "{md}");
+    }
+
+    #[test]
+    fn review_table_gives_recall_and_false_flags() {
+        let rows: Vec<ResultRow> = [(8.0, true), (6.0, false), (2.0, true), (1.0, false), (1.5, false)]
+            .iter()
+            .enumerate()
+            .map(|(i, (e, flag))| {
+                let mut r = row(&format!("c{i}"), "bcpd++", true, 1.0);
+                r.mpe_correspondence_mm = Some(*e);
+                r.needs_review = Some(*flag);
+                r
+            })
+            .collect();
+        let md = review_table(&rows);
+        assert!(md.contains("| BCPD++ | 1 / 2 (50 %) | 1 / 3 (33 %) | 0 |"), "{md}");
+        assert!(review_table(&[row("a", "icp", true, 1.0)]).contains("| ICP | 0 / 0 (—) | 0 / 1 (0 %) | 0 |"));
     }
 
     #[test]

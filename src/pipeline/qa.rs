@@ -48,8 +48,12 @@ pub enum ReviewReason {
     MethodsDisagree,
     /// The uptake/myocardium agreement peaks at another roll about the long axis.
     RollOffPeak,
-    /// The agreement hardly changes with the roll: the roll is not determined.
+    /// The agreement does not single out the estimated roll: a far roll fits
+    /// clearly better, or there is too little RV uptake to tell.
     RollAmbiguous,
+    /// The SPECT uptake hardly follows the CTA LV myocardium at all: the
+    /// registration is far off (a shift, a flip), whatever the roll.
+    UptakeMismatch,
     /// The coarse (landmark) stage was off: nothing fixed the roll.
     CoarseStageOff,
     /// A QA signal could not be computed (too few labelled voxels, no LV axis).
@@ -58,13 +62,14 @@ pub enum ReviewReason {
 
 impl ReviewReason {
     /// Every reason, in label order.
-    pub const ALL: [ReviewReason; 8] = [
+    pub const ALL: [ReviewReason; 9] = [
         ReviewReason::SurfaceResidualHigh,
         ReviewReason::LandmarkResidualHigh,
         ReviewReason::CoarseFineDisagree,
         ReviewReason::MethodsDisagree,
         ReviewReason::RollOffPeak,
         ReviewReason::RollAmbiguous,
+        ReviewReason::UptakeMismatch,
         ReviewReason::CoarseStageOff,
         ReviewReason::QaIncomplete,
     ];
@@ -78,6 +83,7 @@ impl ReviewReason {
             ReviewReason::MethodsDisagree => "methods_disagree",
             ReviewReason::RollOffPeak => "roll_off_peak",
             ReviewReason::RollAmbiguous => "roll_ambiguous",
+            ReviewReason::UptakeMismatch => "uptake_mismatch",
             ReviewReason::CoarseStageOff => "coarse_stage_off",
             ReviewReason::QaIncomplete => "qa_incomplete",
         }
@@ -108,6 +114,8 @@ pub struct RollProfile {
     /// The largest agreement (R² added by the RV wall): how much RV uptake
     /// there is to fix the roll with.
     pub peak_value: f64,
+    /// R² of the SPECT counts on the CTA LV myocardium alone at 0° (0–1).
+    pub lv_agreement: f64,
     /// CTA voxels sampled.
     pub samples: usize,
 }
@@ -148,7 +156,8 @@ impl ReviewReason {
             ReviewReason::CoarseFineDisagree => "coarse and fine transforms disagree: the fine stage moved far from the landmark placement",
             ReviewReason::MethodsDisagree => "the compared methods disagree with the main one",
             ReviewReason::RollOffPeak => "roll off peak: the SPECT uptake matches the CTA myocardium better at another rotation about the LV long axis",
-            ReviewReason::RollAmbiguous => "roll ambiguous: the uptake/myocardium agreement hardly changes with the rotation about the LV long axis",
+            ReviewReason::RollAmbiguous => "roll ambiguous: the uptake/myocardium agreement does not single out the estimated rotation about the LV long axis (a roll 20° or more away fits clearly better, or the RV shows too little uptake to tell)",
+            ReviewReason::UptakeMismatch => "uptake mismatch: the SPECT uptake hardly follows the CTA LV myocardium",
             ReviewReason::CoarseStageOff => "the coarse (landmark) stage was off: nothing fixed the rotation about the LV long axis",
             ReviewReason::QaIncomplete => "a QA signal could not be computed",
         }
@@ -217,20 +226,23 @@ pub struct Thresholds {
     pub ambiguous_margin: f64,
     /// … or the RV wall explains less than this share of the variance at its best.
     pub min_roll_signal: f64,
+    /// [`ReviewReason::UptakeMismatch`] when the LV myocardium explains less than this (R²).
+    pub min_lv_agreement: f64,
 }
 
 impl Thresholds {
     /// The service's thresholds (chosen on the tuning cohorts of docs/registration.md).
     pub const DEFAULT: Thresholds = Thresholds {
-        surface_residual_mm: 2.5,
-        landmark_residual_mm: 8.0,
+        surface_residual_mm: 3.0,
+        landmark_residual_mm: 12.0,
         coarse_fine_mm: 6.0,
         methods_mm: 10.0,
-        off_peak_deg: 10.0,
-        off_peak_gain: 0.1,
+        off_peak_deg: 20.0,
+        off_peak_gain: 0.5,
         far_roll_deg: 20.0,
-        ambiguous_margin: 0.05,
+        ambiguous_margin: -0.2,
         min_roll_signal: 0.001,
+        min_lv_agreement: 0.2,
     };
 }
 
@@ -322,6 +334,9 @@ pub fn verdict(confidence: Confidence, coarse_ran: bool, t: &Thresholds) -> Revi
             }
             if r.peak_margin < t.ambiguous_margin || r.peak_value < t.min_roll_signal {
                 reasons.push(ReviewReason::RollAmbiguous);
+            }
+            if !(r.lv_agreement >= t.min_lv_agreement) {
+                reasons.push(ReviewReason::UptakeMismatch);
             }
         }
         None => reasons.push(ReviewReason::QaIncomplete),
@@ -416,6 +431,7 @@ pub fn roll_profile(
     let direction = Unit::try_new(apex - base, 1e-6)?;
     let interpolant = Interpolant::new(spect, Interpolation::Trilinear);
     let to_index = spect.geometry.world_to_index();
+    let mut lv_agreement = 0.0;
     let agreement: Vec<f64> = ROLL_ANGLES_DEG
         .iter()
         .map(|deg| {
@@ -433,7 +449,11 @@ pub fn roll_profile(
             // what the RV wall adds to the LV myocardium's explanation
             let lv_only: Vec<(f64, f64, f64)> =
                 samples.iter().map(|(s, m, _)| (*s, *m, 0.0)).collect();
-            (r_squared(&samples) - r_squared(&lv_only)).max(0.0)
+            let lv = r_squared(&lv_only);
+            if *deg == 0.0 {
+                lv_agreement = lv;
+            }
+            (r_squared(&samples) - lv).max(0.0)
         })
         .collect();
     let zero = ROLL_ANGLES_DEG.iter().position(|a| *a == 0.0)?;
@@ -457,6 +477,7 @@ pub fn roll_profile(
         gain_at_best: (best_value - agreement[zero]) / scale,
         peak_margin: (agreement[zero] - far) / scale,
         peak_value: best_value,
+        lv_agreement,
         agreement,
         samples: rows.len(),
     })
@@ -622,6 +643,7 @@ mod tests {
             gain_at_best: gain,
             peak_margin: margin,
             peak_value: 0.02,
+            lv_agreement: 0.5,
             samples: 1000,
         }
     }
@@ -631,7 +653,7 @@ mod tests {
         let t = Thresholds::DEFAULT;
         let clean = verdict(confidence(1.0, Some(profile(0.0, 0.0, 0.5))), true, &t);
         assert!(!clean.needs_review && clean.review_reasons.is_empty());
-        let off = verdict(confidence(1.0, Some(profile(20.0, 0.5, -0.1))), true, &t);
+        let off = verdict(confidence(1.0, Some(profile(20.0, 0.8, -0.3))), true, &t);
         assert_eq!(
             off.review_reasons,
             vec![ReviewReason::RollOffPeak, ReviewReason::RollAmbiguous]
