@@ -78,6 +78,28 @@ async fn bcpd_job_on_phantom_uploads_reports_truth_metrics_and_every_artifact() 
     assert!(value("registration.truth_ae") < 15.0);
     assert!(value("compare.icp.truth_gce").is_finite());
     assert!(value("stage.segment.wall_time") > 0.0);
+    // the job resource carries the QA verdict (stored in the jobs.review column)
+    assert!(done["needs_review"].is_boolean(), "{done:#}");
+    assert!(done["review_reasons"].is_array(), "{done:#}");
+    assert!(
+        done["confidence"]["roll"]["agreement"].is_array(),
+        "{done:#}"
+    );
+    assert_eq!(
+        done["needs_review"].as_bool().unwrap(),
+        !done["review_reasons"].as_array().unwrap().is_empty()
+    );
+    let r = app.client.get(app.url("/metrics")).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let prom = r.text().await.unwrap();
+    assert!(
+        prom.contains("cardiofuse_jobs_flagged_total{reason=\"roll_off_peak\"}"),
+        "{prom}"
+    );
+    assert!(
+        prom.contains("cardiofuse_jobs_assessed_total{needs_review="),
+        "{prom}"
+    );
 
     let (status, list) = app.get_json(&format!("/v1/jobs/{job}/artifacts")).await;
     assert_eq!(status, 200);

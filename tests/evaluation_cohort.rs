@@ -96,19 +96,39 @@ fn eval_on_three_small_phantoms_writes_results_tables_and_plots_with_finite_metr
     assert_eq!(stderr.matches("] case_00").count(), 3, "{stderr}");
 
     let rows = from_csv(&std::fs::read_to_string(out.join("results.csv")).unwrap()).unwrap();
-    assert_eq!(rows.len(), 3 * 2 * 2, "case × method × coarse");
+    // plus one coarse-only row per case (the coarse similarity alone)
+    assert_eq!(
+        rows.len(),
+        3 + 3 * 2 * 2,
+        "case × (coarse + method × coarse)"
+    );
     for r in &rows {
         assert!(r.error.is_none(), "{r:?}");
+        let coarse_only = r.method == "coarse";
         for m in Metric::ALL {
+            if coarse_only && matches!(m, Metric::Time | Metric::Dice) {
+                continue; // no fine stage; the Dice is for the fine rows
+            }
             let v = m.of(r).unwrap_or(f64::NAN);
             assert!(v.is_finite(), "{m:?} of {r:?}");
         }
-        assert!((0.0..=1.0).contains(&r.dice.unwrap()));
+        if !coarse_only {
+            assert!((0.0..=1.0).contains(&r.dice.unwrap()));
+        }
         assert_eq!(r.coarse_s.is_some(), r.coarse);
+        // every coarse row carries the truth-free QA verdict
+        assert_eq!(r.needs_review.is_some(), r.coarse, "{r:?}");
+        for a in [r.segment_agreement, r.territory_agreement] {
+            assert!((0.0..=1.0).contains(&a.unwrap()), "{r:?}");
+        }
     }
+    assert_eq!(rows.iter().filter(|r| r.method == "coarse").count(), 3);
     let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
     println!("{tables}");
     assert!(tables.contains("## Table 1") && tables.contains("## Table 2"));
+    assert!(tables.contains("## Headline") && tables.contains("## Registration QA"));
+    // the headline leads: before the paper's tables
+    assert!(tables.find("## Headline") < tables.find("## Table 1"));
     // the tables say which cohort, family and seed they come from
     assert!(
         tables.contains("Purpose: evaluation. Family: basic; cohort base seed: 5;"),

@@ -182,8 +182,30 @@ fn bcpd_job_on_an_unseen_phantom_writes_every_artifact_and_meets_the_truth() {
     assert_eq!(report["method"], "bcpd++");
     assert_eq!(report["models"].as_array().unwrap().len(), 2);
     assert_eq!(report["comparisons"][0]["method"], "icp");
+    // QA without ground truth: a verdict, its reasons and the signals
+    let review = out
+        .review
+        .as_ref()
+        .expect("automatic jobs carry a QA verdict");
+    eprintln!("QA: {review:?}");
+    assert_eq!(report["needs_review"], review.needs_review);
+    assert_eq!(
+        report["review_reasons"].as_array().unwrap().len(),
+        review.review_reasons.len()
+    );
+    assert!(report["confidence"]["surface_residual_mean_mm"].is_f64());
+    assert!(report["confidence"]["coarse_fine_difference_mm"].is_f64());
+    assert!(report["confidence"]["methods_difference_mm"].is_f64());
+    assert_eq!(
+        report["confidence"]["roll"]["angles_deg"]
+            .as_array()
+            .unwrap()
+            .len(),
+        cardiofuse::pipeline::qa::ROLL_ANGLES_DEG.len()
+    );
     let html = std::fs::read_to_string(req.output_dir.join("report.html")).unwrap();
     assert!(html.contains("data:image/png;base64,") && html.contains("cta-lv-rv-unet"));
+    assert!(html.find("id=\"review\"") < html.find("<h2>Pictures</h2>"));
 }
 
 #[test]
@@ -217,6 +239,12 @@ fn without_coarse_the_fine_method_starts_from_world_positions_and_says_so() {
     )
     .unwrap();
     assert!(!b.stage_seconds.iter().any(|(s, _)| s == "coarse"));
+    // nothing fixed the roll: the job says so
+    let review = b.review.as_ref().unwrap();
+    assert!(review.needs_review);
+    assert!(review
+        .review_reasons
+        .contains(&cardiofuse::pipeline::qa::ReviewReason::CoarseStageOff));
     assert!(!b.artifacts.iter().any(|f| f.name == "landmarks.ply"));
     for out in ["a", "b"] {
         let text = std::fs::read(dir.path().join(out).join("report.json")).unwrap();

@@ -272,9 +272,11 @@ pub fn truth_aha_frame(truth: &Truth, case: &str) -> Result<AhaFrame, Evaluation
     let l = &truth.landmarks.cta;
     let mean = |pts: &[[f64; 3]]| {
         let n = pts.len().max(1) as f64;
-        Point3::from(pts.iter().fold(nalgebra::Vector3::zeros(), |a, p| {
-            a + nalgebra::Vector3::new(p[0], p[1], p[2])
-        }) / n)
+        Point3::from(
+            pts.iter().fold(nalgebra::Vector3::zeros(), |a, p| {
+                a + nalgebra::Vector3::new(p[0], p[1], p[2])
+            }) / n,
+        )
     };
     let (apex, base) = (point(&l.apex_mm), point(&l.base_centre_mm));
     let cap = truth.generator.shape.lv_apex_wall_mm / (base - apex).norm();
@@ -425,7 +427,9 @@ impl CaseData {
         let aha = truth_aha_frame(&truth, &case.name)?;
         let myocardium = truth_myocardium(&truth, &cta.geometry);
         if myocardium.is_empty() {
-            return Err(mismatch("no CTA voxel lies in the true LV myocardium".into()));
+            return Err(mismatch(
+                "no CTA voxel lies in the true LV myocardium".into(),
+            ));
         }
         Ok(CaseData {
             aha,

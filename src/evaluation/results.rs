@@ -354,7 +354,9 @@ pub fn from_csv(text: &str) -> Result<Vec<ResultRow>, EvaluationError> {
     let in_order = positions
         .as_ref()
         .is_some_and(|p| p.windows(2).all(|w| w[0] < w[1]));
-    let required = ["case", "seed", "method", "coarse", "mpe_mm", "ae_deg", "error"];
+    let required = [
+        "case", "seed", "method", "coarse", "mpe_mm", "ae_deg", "error",
+    ];
     if !in_order || !required.iter().all(|r| names.contains(r)) {
         return Err(bad(1, format!("header is not {}", CSV_HEADER.join(","))));
     }
@@ -404,9 +406,10 @@ pub fn from_csv(text: &str) -> Result<Vec<ResultRow>, EvaluationError> {
             territory_agreement: num("territory_agreement")?,
             needs_review: match text("needs_review") {
                 "" => None,
-                t => Some(t.parse().map_err(|_| {
-                    bad(line, format!("needs_review is not true/false: {t:?}"))
-                })?),
+                t => Some(
+                    t.parse()
+                        .map_err(|_| bad(line, format!("needs_review is not true/false: {t:?}")))?,
+                ),
             },
             review_reasons: Some(text("review_reasons"))
                 .filter(|e| !e.is_empty())

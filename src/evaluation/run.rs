@@ -13,8 +13,8 @@ use crate::pipeline::automatic::{
 use crate::pipeline::qa;
 use crate::pipeline::LandmarkStageParams;
 use crate::registration::{Method, Similarity, Transform};
-use nalgebra::Point3;
 use crate::segmentation::{ModelPool, Models, SurfaceOptions, SPECT_LV_LABEL};
+use nalgebra::Point3;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;

@@ -187,9 +187,7 @@ pub fn agreement_cell(rows: &[&ResultRow], metric: Metric) -> String {
 /// long axis shows in (correspondence error, myocardium voxel error,
 /// segment and territory agreement), every case counted, failures as wrong.
 pub fn headline_table(rows: &[ResultRow]) -> String {
-    let mut out = String::from(
-        "## Headline: errors a roll about the LV long axis shows in\n\n",
-    );
+    let mut out = String::from("## Headline: errors a roll about the LV long axis shows in\n\n");
     out.push_str(
         "Per case: correspondence error = mean distance of the truth SPECT epicardium \
          moved by the estimate to its true CTA partners; voxel error = mean \
@@ -422,7 +420,12 @@ mod tests {
         rows.push(failed);
         let md = headline_table(&rows);
         // mean of the 4 measured 3.00; median of 1,2,3,6,∞ is 3; p90 and max ∞; 2 wrong
-        assert!(md.contains("| coarse + fine | ICP | 3.00 / 3.00 / ∞ / ∞ / 2 | 3.00 / 3.00 / ∞ / ∞ / 2 |"), "{md}");
+        assert!(
+            md.contains(
+                "| coarse + fine | ICP | 3.00 / 3.00 / ∞ / ∞ / 2 | 3.00 / 3.00 / ∞ / ∞ / 2 |"
+            ),
+            "{md}"
+        );
         // segment: 95, 90, 85, 70 and a failure (0 %): mean 85.0, min 0.0, 3 below 90 %
         assert!(md.contains("| 85.0 / 0.0 / 3 |"), "{md}");
         assert!(md.contains("| 5 / 1 |"), "{md}");
@@ -430,19 +433,29 @@ mod tests {
 
     #[test]
     fn review_table_gives_recall_and_false_flags() {
-        let rows: Vec<ResultRow> = [(8.0, true), (6.0, false), (2.0, true), (1.0, false), (1.5, false)]
-            .iter()
-            .enumerate()
-            .map(|(i, (e, flag))| {
-                let mut r = row(&format!("c{i}"), "bcpd++", true, 1.0);
-                r.mpe_correspondence_mm = Some(*e);
-                r.needs_review = Some(*flag);
-                r
-            })
-            .collect();
+        let rows: Vec<ResultRow> = [
+            (8.0, true),
+            (6.0, false),
+            (2.0, true),
+            (1.0, false),
+            (1.5, false),
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, (e, flag))| {
+            let mut r = row(&format!("c{i}"), "bcpd++", true, 1.0);
+            r.mpe_correspondence_mm = Some(*e);
+            r.needs_review = Some(*flag);
+            r
+        })
+        .collect();
         let md = review_table(&rows);
-        assert!(md.contains("| BCPD++ | 1 / 2 (50 %) | 1 / 3 (33 %) | 0 |"), "{md}");
-        assert!(review_table(&[row("a", "icp", true, 1.0)]).contains("| ICP | 0 / 0 (—) | 0 / 1 (0 %) | 0 |"));
+        assert!(
+            md.contains("| BCPD++ | 1 / 2 (50 %) | 1 / 3 (33 %) | 0 |"),
+            "{md}"
+        );
+        assert!(review_table(&[row("a", "icp", true, 1.0)])
+            .contains("| ICP | 0 / 0 (—) | 0 / 1 (0 %) | 0 |"));
     }
 
     #[test]

@@ -161,7 +161,12 @@ impl Report {
             if !r.signals.is_empty() {
                 h.push_str("<table><tr><th>Signal</th><th>Value</th></tr>\n");
                 for (name, value) in &r.signals {
-                    let _ = writeln!(h, "<tr><td>{}</td><td>{}</td></tr>", escape(name), escape(value));
+                    let _ = writeln!(
+                        h,
+                        "<tr><td>{}</td><td>{}</td></tr>",
+                        escape(name),
+                        escape(value)
+                    );
                 }
                 h.push_str("</table>\n");
             }

@@ -307,12 +307,19 @@ mod tests {
             let a = myocardium_agreement(&f, &pts, &estimated, &identity, &|x| *x).unwrap();
             let alpha = alpha_deg.abs();
             let n = pts.len() as f64;
-            let segment =
-                (cap as f64 + apical as f64 * (1.0 - alpha / 90.0) + rest as f64 * (1.0 - alpha / 60.0))
-                    / n;
+            let segment = (cap as f64
+                + apical as f64 * (1.0 - alpha / 90.0)
+                + rest as f64 * (1.0 - alpha / 60.0))
+                / n;
             let territory = (cap as f64 + (apical + rest) as f64 * (1.0 - alpha / 120.0)) / n;
-            assert!((a.segment_agreement - segment).abs() < 1e-12, "{alpha}: {a:?} vs {segment}");
-            assert!((a.territory_agreement - territory).abs() < 1e-12, "{alpha}: {a:?}");
+            assert!(
+                (a.segment_agreement - segment).abs() < 1e-12,
+                "{alpha}: {a:?} vs {segment}"
+            );
+            assert!(
+                (a.territory_agreement - territory).abs() < 1e-12,
+                "{alpha}: {a:?}"
+            );
             let chord = |r: f64| 2.0 * r * (alpha.to_radians() / 2.0).sin();
             assert!((a.displacement_mean_mm - (chord(20.0) + chord(24.0)) / 2.0).abs() < 1e-9);
             assert!((a.displacement_max_mm - chord(24.0)).abs() < 1e-9);

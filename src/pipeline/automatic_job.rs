@@ -129,7 +129,11 @@ fn review_metrics(review: &qa::Review, out: &mut Vec<Metric>) {
             out.push(Metric::new(format!("qa.{name}"), v, unit));
         }
     };
-    push("needs_review", Some(f64::from(u8::from(review.needs_review))), "1");
+    push(
+        "needs_review",
+        Some(f64::from(u8::from(review.needs_review))),
+        "1",
+    );
     push("coarse_fine_difference", c.coarse_fine_difference_mm, "mm");
     push("methods_difference", c.methods_difference_mm, "mm");
     if let Some(r) = &c.roll {

@@ -4,9 +4,9 @@
 //! families of its own; gauges such as jobs by state are read from the
 //! database at scrape time and appended by the `/metrics` handler.
 
+use crate::pipeline::qa::ReviewReason;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use crate::pipeline::qa::ReviewReason;
 use std::sync::Mutex;
 
 /// Upper bounds (s) of the stage duration histogram buckets.
@@ -156,7 +156,9 @@ impl Registry {
             );
         }
         let r = self.reviews.lock().unwrap_or_else(|e| e.into_inner());
-        out.push_str("# HELP cardiofuse_jobs_assessed_total Succeeded automatic jobs by QA verdict.\n");
+        out.push_str(
+            "# HELP cardiofuse_jobs_assessed_total Succeeded automatic jobs by QA verdict.\n",
+        );
         out.push_str("# TYPE cardiofuse_jobs_assessed_total counter\n");
         let _ = writeln!(
             out,
