@@ -165,7 +165,8 @@ pub fn error_cell(rows: &[&ResultRow], metric: Metric) -> String {
         }
     };
     let mean = MeanSd::of(&measured).map_or("—".into(), |m| format!("{:.2}", m.mean));
-    let wrong = v.iter().filter(|x| !(**x <= WRONG_MM)).count();
+    // NaN counts as wrong
+    let wrong = v.iter().filter(|x| x.is_nan() || **x > WRONG_MM).count();
     format!("{mean} / {} / {} / {} / {wrong}", q(0.5), q(0.9), q(1.0))
 }
 

@@ -146,9 +146,9 @@ impl Report {
             } else {
                 ("#e3f6e5;border:2px solid #2e7d32", "No QA flag raised")
             };
-            let _ = write!(
+            let _ = writeln!(
                 h,
-                "<div id=\"review\" style=\"background:{colour};padding:1em;margin:1em 0\"><h2>Registration QA: {}</h2>\n",
+                "<div id=\"review\" style=\"background:{colour};padding:1em;margin:1em 0\"><h2>Registration QA: {}</h2>",
                 escape(verdict)
             );
             if !r.reasons.is_empty() {

@@ -324,7 +324,8 @@ pub fn assess(inputs: &QaInputs<'_>, thresholds: &Thresholds) -> Review {
 
 /// The verdict on computed signals.
 pub fn verdict(confidence: Confidence, coarse_ran: bool, t: &Thresholds) -> Review {
-    let above = |v: Option<f64>, limit: f64| v.is_some_and(|v| !(v <= limit));
+    // a NaN signal is not a pass
+    let above = |v: Option<f64>, limit: f64| v.is_some_and(|v| v.is_nan() || v > limit);
     let mut reasons = Vec::new();
     if above(
         Some(confidence.surface_residual_mean_mm),
@@ -349,7 +350,7 @@ pub fn verdict(confidence: Confidence, coarse_ran: bool, t: &Thresholds) -> Revi
             if r.peak_margin < t.ambiguous_margin || r.peak_value < t.min_roll_signal {
                 reasons.push(ReviewReason::RollAmbiguous);
             }
-            if !(r.lv_agreement >= t.min_lv_agreement) {
+            if r.lv_agreement.is_nan() || r.lv_agreement < t.min_lv_agreement {
                 reasons.push(ReviewReason::UptakeMismatch);
             }
         }
@@ -513,7 +514,7 @@ pub fn r_squared(samples: &[(f64, f64, f64)]) -> f64 {
         cov += d * d.transpose();
     }
     let total = cov[(0, 0)];
-    if !(total > 0.0) {
+    if total.is_nan() || total <= 0.0 {
         return 0.0;
     }
     // regress on whichever indicators vary (an absent RV wall leaves one)
