@@ -171,6 +171,16 @@ fn bcpd_job_on_an_unseen_phantom_writes_every_artifact_and_meets_the_truth() {
     );
     assert!(tre < 20.0, "correspondence error {tre} mm");
     assert!(metric(&out, "compare.icp.truth_ae").is_finite());
+    // the roll-sensitive figures, for the job and for the coarse stage alone
+    for name in ["registration", "coarse"] {
+        let seg = metric(&out, &format!("{name}.truth_segment_agreement"));
+        let ter = metric(&out, &format!("{name}.truth_territory_agreement"));
+        assert!(
+            (0.0..=1.0).contains(&seg) && seg <= ter,
+            "{name}: {seg} {ter}"
+        );
+        assert!(metric(&out, &format!("{name}.truth_voxel_error")) >= 0.0);
+    }
     assert!(metric(&out, "fusion.overlap_fraction") > 0.0);
 
     let report: serde_json::Value =

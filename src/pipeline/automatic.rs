@@ -353,6 +353,34 @@ pub fn truth_metrics(
     PaperMetrics::evaluate(&metric_truth, |q| spect_to_cta.apply(q)).map_err(PipelineError::Metrics)
 }
 
+/// The roll-sensitive figures against a phantom's `truth.json`: the
+/// displacement error and the AHA segment / coronary territory agreement on
+/// the true CTA LV myocardium voxels of the CTA grid `cta`
+/// ([`crate::metrics::myocardium_agreement`], truth frame as in `cardiofuse
+/// eval`).
+///
+/// # Errors
+/// [`PipelineError::Metrics`] when the truth gives no AHA frame or no myocardium voxel.
+pub fn truth_myocardium_metrics(
+    truth: &Truth,
+    cta: &crate::imaging::Geometry,
+    spect_to_cta: &Transform,
+) -> Result<crate::metrics::MyocardiumAgreement, PipelineError> {
+    let frame = crate::evaluation::case::truth_aha_frame(truth, "job").map_err(|e| {
+        PipelineError::Metrics(crate::metrics::MetricsError::Degenerate(e.to_string()))
+    })?;
+    let voxels = crate::evaluation::case::truth_myocardium(truth, cta);
+    let true_map = truth.spect_to_cta();
+    crate::metrics::myocardium_agreement(
+        &frame,
+        &voxels,
+        &|x| spect_to_cta.apply_inverse(x).ok(),
+        &|x| true_map.apply_inverse(x).ok(),
+        &|y| true_map.apply(y),
+    )
+    .map_err(PipelineError::Metrics)
+}
+
 /// The CTA cloud the fine stage registers onto: the LV epicardium without
 /// the flat lid the label surface has at the valve plane (the SPECT
 /// epicardium is an open cup; a lid would pull its base outwards).

@@ -22,6 +22,7 @@ struct Shared<'a> {
     target: &'a [Point3<f64>],
     landmarks: Option<&'a CoarseStage>,
     truth: Option<&'a Truth>,
+    cta_grid: &'a crate::imaging::Geometry,
     cancel: &'a CancelFlag,
 }
 
@@ -48,12 +49,21 @@ fn register_and_score(
         Some(t) => Some(automatic::truth_metrics(t, source, &result.spect_to_cta)?),
         None => None,
     };
+    let truth_myocardium = match shared.truth {
+        Some(t) => Some(automatic::truth_myocardium_metrics(
+            t,
+            shared.cta_grid,
+            &result.spect_to_cta,
+        )?),
+        None => None,
+    };
     let summary = MethodSummary {
         method: MethodName::of_registration(method),
         parameters: method.params_json(),
         diagnostics: Some(result.fine.diagnostics.clone()),
         fit: Some(fit),
         truth,
+        truth_myocardium,
         error: None,
     };
     Ok((result, summary))
@@ -87,6 +97,12 @@ fn summary_metrics(summary: &MethodSummary, prefix: &str, out: &mut Vec<Metric>)
             push("truth_mpe_correspondence", c, "mm");
         }
     }
+    if let Some(a) = &summary.truth_myocardium {
+        push("truth_voxel_error", a.displacement_mean_mm, "mm");
+        push("truth_voxel_error_p90", a.displacement_p90_mm, "mm");
+        push("truth_segment_agreement", a.segment_agreement, "1");
+        push("truth_territory_agreement", a.territory_agreement, "1");
+    }
 }
 
 /// The coarse stage's own figures: its fit, and (with a phantom's truth)
@@ -95,6 +111,7 @@ fn coarse_metrics(
     stage: &CoarseStage,
     segmented: &Segmented,
     truth: Option<&Truth>,
+    cta_grid: &crate::imaging::Geometry,
 ) -> Result<Vec<Metric>, PipelineError> {
     let mut metrics = Vec::new();
     if let Some(truth) = truth {
@@ -109,6 +126,23 @@ fn coarse_metrics(
             ("coarse.truth_gce", m.gce_mm, "mm"),
         ] {
             metrics.push(Metric::new(name, value, unit));
+        }
+        if let Some(c) = m.mpe_correspondence_mm {
+            metrics.push(Metric::new("coarse.truth_mpe_correspondence", c, "mm"));
+        }
+        let a = automatic::truth_myocardium_metrics(truth, cta_grid, &coarse_only)?;
+        for (name, value, unit) in [
+            ("coarse.truth_voxel_error", a.displacement_mean_mm, "mm"),
+            ("coarse.truth_segment_agreement", a.segment_agreement, "1"),
+            (
+                "coarse.truth_territory_agreement",
+                a.territory_agreement,
+                "1",
+            ),
+        ] {
+            if value.is_finite() {
+                metrics.push(Metric::new(name, value, unit));
+            }
         }
     }
     metrics.push(Metric::new(
@@ -203,6 +237,7 @@ pub(super) fn transform(
         target: &target,
         landmarks: landmarks_stage.as_ref(),
         truth: spec.truth.as_deref(),
+        cta_grid: &cta.geometry,
         cancel,
     };
     let (main, main_summary) = register_and_score(&spec.method, &shared)?;
@@ -214,7 +249,7 @@ pub(super) fn transform(
         ));
     }
     let mut metrics = match &landmarks_stage {
-        Some(stage) => coarse_metrics(stage, &segmented, spec.truth.as_deref())?,
+        Some(stage) => coarse_metrics(stage, &segmented, spec.truth.as_deref(), &cta.geometry)?,
         None => Vec::new(),
     };
     summary_metrics(&main_summary, "registration", &mut metrics);

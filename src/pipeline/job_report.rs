@@ -131,6 +131,9 @@ pub struct MethodSummary {
     pub fit: Option<FitQuality>,
     /// The paper's figures against a phantom's truth; `null` without `truth`.
     pub truth: Option<PaperMetrics>,
+    /// Voxel displacement error and AHA segment / territory agreement on the
+    /// true CTA LV myocardium; `null` without `truth`.
+    pub truth_myocardium: Option<crate::metrics::MyocardiumAgreement>,
     /// Why a compared method failed (a finding, not a failed job); `null` otherwise.
     pub error: Option<String>,
 }
@@ -144,6 +147,7 @@ impl MethodSummary {
             diagnostics: None,
             fit: None,
             truth: None,
+            truth_myocardium: None,
             error: None,
         }
     }
