@@ -720,6 +720,7 @@ impl cardiofuse::jobs::JobRunner for DicomArtifactRunner {
             ],
             stage_seconds: Vec::new(),
             metrics: Vec::new(),
+            review: None,
         })
     }
 }

@@ -7,7 +7,7 @@ use super::clock::StageClock;
 use super::job_report::{Comparison, MethodSummary, TransformDifference};
 use super::source::{AutomaticParts, Registered};
 use super::spec::{AutomaticSpec, MethodName};
-use super::{stage, Metric, PipelineError};
+use super::{qa, stage, Metric, PipelineError};
 use crate::cancel::CancelFlag;
 use crate::imaging::Volume;
 use crate::phantom::Truth;
@@ -22,6 +22,7 @@ struct Shared<'a> {
     target: &'a [Point3<f64>],
     landmarks: Option<&'a CoarseStage>,
     truth: Option<&'a Truth>,
+    cta_grid: &'a crate::imaging::Geometry,
     cancel: &'a CancelFlag,
 }
 
@@ -48,12 +49,21 @@ fn register_and_score(
         Some(t) => Some(automatic::truth_metrics(t, source, &result.spect_to_cta)?),
         None => None,
     };
+    let truth_myocardium = match shared.truth {
+        Some(t) => Some(automatic::truth_myocardium_metrics(
+            t,
+            shared.cta_grid,
+            &result.spect_to_cta,
+        )?),
+        None => None,
+    };
     let summary = MethodSummary {
         method: MethodName::of_registration(method),
         parameters: method.params_json(),
         diagnostics: Some(result.fine.diagnostics.clone()),
         fit: Some(fit),
         truth,
+        truth_myocardium,
         error: None,
     };
     Ok((result, summary))
@@ -87,6 +97,12 @@ fn summary_metrics(summary: &MethodSummary, prefix: &str, out: &mut Vec<Metric>)
             push("truth_mpe_correspondence", c, "mm");
         }
     }
+    if let Some(a) = &summary.truth_myocardium {
+        push("truth_voxel_error", a.displacement_mean_mm, "mm");
+        push("truth_voxel_error_p90", a.displacement_p90_mm, "mm");
+        push("truth_segment_agreement", a.segment_agreement, "1");
+        push("truth_territory_agreement", a.territory_agreement, "1");
+    }
 }
 
 /// The coarse stage's own figures: its fit, and (with a phantom's truth)
@@ -95,6 +111,7 @@ fn coarse_metrics(
     stage: &CoarseStage,
     segmented: &Segmented,
     truth: Option<&Truth>,
+    cta_grid: &crate::imaging::Geometry,
 ) -> Result<Vec<Metric>, PipelineError> {
     let mut metrics = Vec::new();
     if let Some(truth) = truth {
@@ -110,6 +127,23 @@ fn coarse_metrics(
         ] {
             metrics.push(Metric::new(name, value, unit));
         }
+        if let Some(c) = m.mpe_correspondence_mm {
+            metrics.push(Metric::new("coarse.truth_mpe_correspondence", c, "mm"));
+        }
+        let a = automatic::truth_myocardium_metrics(truth, cta_grid, &coarse_only)?;
+        for (name, value, unit) in [
+            ("coarse.truth_voxel_error", a.displacement_mean_mm, "mm"),
+            ("coarse.truth_segment_agreement", a.segment_agreement, "1"),
+            (
+                "coarse.truth_territory_agreement",
+                a.territory_agreement,
+                "1",
+            ),
+        ] {
+            if value.is_finite() {
+                metrics.push(Metric::new(name, value, unit));
+            }
+        }
     }
     metrics.push(Metric::new(
         "coarse.landmark_rms",
@@ -118,6 +152,29 @@ fn coarse_metrics(
     ));
     metrics.push(Metric::new("coarse.scale", stage.coarse.scale, "1"));
     Ok(metrics)
+}
+
+/// The QA signals as job metrics (`qa.*`), so that they are stored and
+/// listed with the others.
+fn review_metrics(review: &qa::Review, out: &mut Vec<Metric>) {
+    let c = &review.confidence;
+    let mut push = |name: &str, value: Option<f64>, unit: &str| {
+        if let Some(v) = value.filter(|v| v.is_finite()) {
+            out.push(Metric::new(format!("qa.{name}"), v, unit));
+        }
+    };
+    push(
+        "needs_review",
+        Some(f64::from(u8::from(review.needs_review))),
+        "1",
+    );
+    push("coarse_fine_difference", c.coarse_fine_difference_mm, "mm");
+    push("methods_difference", c.methods_difference_mm, "mm");
+    if let Some(r) = &c.roll {
+        push("roll_best_offset", Some(r.best_offset_deg), "deg");
+        push("roll_gain_at_best", Some(r.gain_at_best), "1");
+        push("roll_peak_margin", Some(r.peak_margin), "1");
+    }
 }
 
 /// Runs the automatic stages up to the fused map (see the module docs).
@@ -180,6 +237,7 @@ pub(super) fn transform(
         target: &target,
         landmarks: landmarks_stage.as_ref(),
         truth: spec.truth.as_deref(),
+        cta_grid: &cta.geometry,
         cancel,
     };
     let (main, main_summary) = register_and_score(&spec.method, &shared)?;
@@ -191,7 +249,7 @@ pub(super) fn transform(
         ));
     }
     let mut metrics = match &landmarks_stage {
-        Some(stage) => coarse_metrics(stage, &segmented, spec.truth.as_deref())?,
+        Some(stage) => coarse_metrics(stage, &segmented, spec.truth.as_deref(), &cta.geometry)?,
         None => Vec::new(),
     };
     summary_metrics(&main_summary, "registration", &mut metrics);
@@ -228,7 +286,33 @@ pub(super) fn transform(
         }
     }
 
+    // QA without ground truth: every automatic job says whether to review it
+    let review = main_summary.fit.as_ref().map(|fit| {
+        let methods_difference_mm = comparisons
+            .iter()
+            .filter_map(|c| c.difference.max_difference_mm)
+            .reduce(f64::max);
+        qa::assess(
+            &qa::QaInputs {
+                segmented: &segmented,
+                cta,
+                spect,
+                source: automatic::fine_source(&segmented, landmarks_stage.as_ref()),
+                stage: landmarks_stage.as_ref(),
+                axis: cta_landmarks.as_ref().map(|c| &c.long_axis),
+                spect_to_cta: &main.spect_to_cta,
+                fit,
+                methods_difference_mm,
+            },
+            &qa::Thresholds::DEFAULT,
+        )
+    });
+    if let Some(r) = &review {
+        review_metrics(r, &mut metrics);
+    }
+
     Ok(Registered {
+        review,
         method: MethodName::of_registration(&main.method),
         initial: Some(main.initial),
         own: main.fine.transform.clone(),
