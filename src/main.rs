@@ -39,7 +39,7 @@ enum Command {
     Landmarks(cardiofuse::landmarks::cli::LandmarksArgs),
     /// Measure against phantom ground truth: `eval --cohort DIR` runs the whole
     /// pipeline on a cohort (the paper's Tables 1 and 2); `eval segmentation` the U-Nets.
-    Eval(cardiofuse::evaluation::cli::EvalArgs),
+    Eval(Box<cardiofuse::evaluation::cli::EvalArgs>),
     /// Segmentation model tooling (training data export).
     Segmentation {
         /// What to do.
@@ -62,7 +62,7 @@ fn main() -> anyhow::Result<()> {
         Command::Register(args) => cardiofuse::registration::cli::run(args),
         Command::Phantom(args) => cardiofuse::phantom::cli::run(args),
         Command::Landmarks(args) => cardiofuse::landmarks::cli::run(args),
-        Command::Eval(args) => cardiofuse::evaluation::cli::run(args),
+        Command::Eval(args) => cardiofuse::evaluation::cli::run(*args),
         Command::Segmentation { what } => cardiofuse::segmentation::cli::run(&what),
     }
 }

@@ -137,6 +137,15 @@ fn distance_to_polyline(p: &Point3<f64>, line: &[Point3<f64>]) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// These hearts are posed at random, not in a patient's LPS frame, so the
+/// CTA axis's anatomical check (left-anterior-inferior apex) is off.
+fn free_pose_cta_params() -> cta::CtaParams {
+    cta::CtaParams {
+        anatomical_apex: None,
+        ..Default::default()
+    }
+}
+
 fn cta_pose() -> Similarity {
     Similarity::from_scaled_axis(
         Vector3::new(0.5, -0.3, 0.8),
@@ -219,6 +228,7 @@ fn cta_landmarks_of_a_synthetic_heart_lie_on_the_known_anatomy() {
     let lv = map(&pose, &h.lv_surface(1.0, 0.0));
     let rv = map(&pose, &h.rv_surface(1.0));
     let params = cta::CtaParams {
+        anatomical_apex: None,
         groove_rule: cta::GrooveRule::ContactBoundary,
         ..Default::default()
     };
@@ -254,6 +264,7 @@ fn paper_plane_cut_candidates_fall_between_septum_and_grooves() {
     let lv = h.lv_surface(1.0, 0.0);
     let rv = h.rv_surface(1.0);
     let params = cta::CtaParams {
+        anatomical_apex: None,
         groove_rule: cta::GrooveRule::JunctionPlaneCut,
         ..Default::default()
     };
@@ -275,10 +286,11 @@ fn cta_without_contact_falls_back_and_records_it() {
         .iter()
         .map(|p| p + Vector3::new(15.0, 0.0, 0.0))
         .collect();
-    let found = cta::detect(&lv, &rv, &cta::CtaParams::default()).unwrap();
+    let found = cta::detect(&lv, &rv, &free_pose_cta_params()).unwrap();
     assert!(found.contact.fell_back);
     assert!(found.junction_plane.normal.dot(&Vector3::x()) > 0.99);
     let strict = cta::CtaParams {
+        anatomical_apex: None,
         allow_fallback: false,
         ..Default::default()
     };
@@ -332,7 +344,7 @@ fn coarse_figures(
     let cta_lv = map(&pose, &h.lv_surface(1.0, 0.0));
     let cta_rv = map(&pose, &h.rv_surface(1.0));
     let spect_lv = spect_cloud(h, local_to_spect, seed);
-    let c = cta::detect(&cta_lv, &cta_rv, &cta::CtaParams::default()).unwrap();
+    let c = cta::detect(&cta_lv, &cta_rv, &free_pose_cta_params()).unwrap();
     let s = spect::detect(&spect_lv, &hinted_params(local_to_spect, hint_err_deg)).unwrap();
     let reg = coarse_register(
         &s.kept_points,
@@ -554,4 +566,51 @@ fn patient_frame_cue_falls_back_to_rv_uptake_when_the_lv_axes_disagree() {
     // without the CTA frame the cue cannot run at all
     let err = spect::detect_with_image(&cloud, &image, &params).unwrap_err();
     assert!(err.to_string().contains("patient_frame"), "{err}");
+}
+
+/// The image's LV axis (a job: the SPECT segmentation's frame) replaces the
+/// cloud's own only when the two conflict by more than `max_axis_conflict_deg`.
+#[test]
+fn image_axis_replaces_the_clouds_axis_only_when_they_conflict() {
+    let mut rng = ChaCha8Rng::seed_from_u64(46);
+    let t = random_similarity(&mut rng, 70.0);
+    let cloud = spect_cloud(&STANDARD, &t, 7);
+    let params = hinted_params(&t, 5.0);
+    let true_axis = t.rotation * -Vector3::z();
+    let tilted = |deg: f64| {
+        let r = Rotation3::from_axis_angle(&Vector3::x_axis(), deg.to_radians());
+        t.rotation * (r * -Vector3::z())
+    };
+    let axis_with = |image_axis: Vector3<f64>| {
+        let context = spect::SpectContext {
+            lv_axis: Some(image_axis),
+            ..Default::default()
+        };
+        let found = spect::detect_in_context(&cloud, &context, &params).unwrap();
+        found.long_axis.apex_direction
+    };
+    // 5° off: the cloud's refined axis is kept (within 2° of the truth)
+    let kept = axis_with(tilted(5.0)).angle(&true_axis).to_degrees();
+    assert!(kept < 2.0, "{kept}");
+    // 30° off: conflict, the image's direction is taken as it is
+    let taken = axis_with(tilted(30.0));
+    assert!(taken.angle(&tilted(30.0)).to_degrees() < 1.0);
+    // and switched off, the cloud's axis again
+    let off = spect::SpectParams {
+        axis_from_image: false,
+        ..params.clone()
+    };
+    let context = spect::SpectContext {
+        lv_axis: Some(tilted(30.0)),
+        ..Default::default()
+    };
+    let found = spect::detect_in_context(&cloud, &context, &off).unwrap();
+    assert!(
+        found
+            .long_axis
+            .apex_direction
+            .angle(&true_axis)
+            .to_degrees()
+            < 2.0
+    );
 }

@@ -13,6 +13,7 @@ use super::tables::display_name;
 use super::write_outputs;
 use crate::phantom::cohort_case_seed;
 use crate::phantom::output::files;
+use crate::pipeline::LandmarkStageParams;
 use crate::registration::cli::json_argument;
 use crate::registration::Method;
 use crate::segmentation::card::ModelCard;
@@ -64,6 +65,10 @@ pub struct CohortEvalArgs {
     /// not named keep their defaults.
     #[arg(long)]
     pub method_params: Option<String>,
+    /// Landmark and coarse settings as a job's `landmarks` object (JSON, or
+    /// `@FILE`); fields not given keep the job defaults.
+    #[arg(long)]
+    pub landmark_params: Option<String>,
     /// Only the rows without the coarse stage (Table 2). Default: both settings.
     #[arg(long, conflicts_with = "coarse_only")]
     pub no_coarse: bool,
@@ -269,6 +274,7 @@ fn run_cohort(args: &CohortEvalArgs) -> Result<()> {
         dice: !args.no_dice,
         given_params,
         debug_dir: args.debug_dir.clone(),
+        landmarks: landmark_settings(args.landmark_params.as_deref())?,
         ..EvaluationSettings::default()
     };
     let threads = args.threads.max(1);
@@ -464,9 +470,38 @@ fn run_tables(args: &TablesArgs) -> Result<()> {
     Ok(())
 }
 
+/// The `--landmark-params` settings, parsed as a job's `landmarks` object.
+fn landmark_settings(given: Option<&str>) -> Result<LandmarkStageParams> {
+    let text = match given {
+        Some(t) => match t.strip_prefix('@') {
+            Some(path) => std::fs::read_to_string(path)
+                .with_context(|| format!("reading --landmark-params file {path}"))?,
+            None => t.to_string(),
+        },
+        None => return Ok(LandmarkStageParams::from_job_json(None)?),
+    };
+    let raw: serde_json::Value =
+        serde_json::from_str(&text).context("--landmark-params is not JSON")?;
+    Ok(LandmarkStageParams::from_job_json(Some(&raw))?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn landmark_params_reach_the_settings_and_unknown_fields_are_refused() {
+        let p = landmark_settings(Some(r#"{"spect": {"axis_from_image": false}}"#)).unwrap();
+        assert!(!p.spect.axis_from_image);
+        // the job default septum cue stays when the cue is not given
+        assert!(matches!(
+            p.spect.septum,
+            crate::landmarks::spect::SeptumCue::PatientFrame { .. }
+        ));
+        assert!(landmark_settings(None).unwrap().spect.axis_from_image);
+        assert!(landmark_settings(Some(r#"{"spect": {"axis_from_imag": false}}"#)).is_err());
+        assert!(landmark_settings(Some("not json")).is_err());
+    }
     use clap::Parser;
 
     #[derive(Debug, Parser)]

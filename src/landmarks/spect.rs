@@ -137,8 +137,9 @@ pub struct SpectContext<'a> {
     /// The CTA's LV frame, read by the patient-frame cue.
     pub cta: Option<CtaFrame>,
     /// An independent base → apex direction (the SPECT segmentation's LV
-    /// frame, found in the image): used as the long axis's direction instead
-    /// of searching from `apex_hint` (which assumes a short-axis volume).
+    /// frame, found in the image): used as the long axis's direction when the
+    /// cloud's own axis (searched from `apex_hint`, which assumes a
+    /// short-axis volume) disagrees with it.
     pub lv_axis: Option<Vector3<f64>>,
 }
 
@@ -195,6 +196,12 @@ pub struct SpectParams {
     pub plane_tolerance_mm: f64,
     /// Half-width of the coverage search around a septum direction (degrees).
     pub prior_window_deg: f64,
+    /// Take the long axis's direction from [`SpectContext::lv_axis`] (a job:
+    /// the SPECT segmentation's LV frame) when the cloud's own axis is more
+    /// than `max_axis_conflict_deg` away from it; `false` keeps the cloud's.
+    pub axis_from_image: bool,
+    /// See `axis_from_image` (degrees).
+    pub max_axis_conflict_deg: f64,
     /// Relative coverage gain needed to move off the septum direction.
     pub min_coverage_gain: f64,
     /// Long-axis search.
@@ -253,6 +260,8 @@ impl Default for SpectParams {
             plane_offset_fraction: 0.6,
             plane_tolerance_mm: 1.5,
             prior_window_deg: 30.0,
+            axis_from_image: true,
+            max_axis_conflict_deg: 15.0,
             min_coverage_gain: 0.5,
             axis: AxisParams::default(),
             search: SearchParams::default(),
@@ -364,19 +373,20 @@ pub fn detect_in_context(
     let spacing = median_spacing(&kept, &tree);
 
     // long axis, then the RANSAC centre in the short-axis projection
-    // an axis found in the image is kept as it is: the slice-centre
-    // refinement on a segmented cloud drifts towards whatever extra blobs the
-    // segmentation kept, and the image-based frame does not
-    let mut first = match context.lv_axis {
-        Some(axis) => {
+    // the cloud's own axis, searched from the short-axis hint; when an axis
+    // found in the image disagrees with it, the image's is kept as it is (the
+    // slice-centre refinement on a segmented cloud drifts towards whatever
+    // extra blobs the segmentation kept, the image-based frame does not)
+    let mut first = lv_axis::find_long_axis(&kept, params.apex_hint.as_ref(), &params.axis)?;
+    if let Some(axis) = context.lv_axis.filter(|_| params.axis_from_image) {
+        if first.apex_direction.angle(&axis).to_degrees() > params.max_axis_conflict_deg {
             let fixed = AxisParams {
                 iterations: 0,
                 ..params.axis.clone()
             };
-            lv_axis::find_long_axis(&kept, Some(&axis), &fixed)?
+            first = lv_axis::find_long_axis(&kept, Some(&axis), &fixed)?;
         }
-        None => lv_axis::find_long_axis(&kept, params.apex_hint.as_ref(), &params.axis)?,
-    };
+    }
     let patient_frame = match (&params.septum, context.cta) {
         (SeptumCue::PatientFrame { .. }, None) => {
             return Err(LandmarkError::InvalidParameter {
