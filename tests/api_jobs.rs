@@ -592,7 +592,10 @@ async fn a_job_shows_the_spec_it_runs_with_every_default_filled_in() {
     assert_eq!(options["params"]["max_iterations"], 7);
     assert!(options["params"]["tolerance"].is_number(), "{options}");
     assert_eq!(options["coarse_registration"], true);
-    assert_eq!(options["landmarks"]["spect"]["septum"]["cue"], "patient_frame");
+    assert_eq!(
+        options["landmarks"]["spect"]["septum"]["cue"],
+        "patient_frame"
+    );
     // the canonical form, sent back as a body, is the same job
     let mut again = options.clone();
     again["cta_study_id"] = json!(cta);

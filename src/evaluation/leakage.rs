@@ -584,8 +584,11 @@ mod tests {
             );
             // per family, the registry holds a training cohort that is exactly
             // the cards' training patients of that family
-            let families: BTreeSet<&str> =
-                training.patients.iter().map(|p| p.family.as_str()).collect();
+            let families: BTreeSet<&str> = training
+                .patients
+                .iter()
+                .map(|p| p.family.as_str())
+                .collect();
             assert_eq!(families.len(), 2, "{stem}: trained on both families");
             for family in families {
                 let of_family: BTreeSet<Patient> = training
@@ -594,9 +597,9 @@ mod tests {
                     .filter(|p| p.family == family)
                     .cloned()
                     .collect();
-                let registered = registry.find(&of_family).unwrap_or_else(|| {
-                    panic!("{stem}'s {family} training set is not registered")
-                });
+                let registered = registry
+                    .find(&of_family)
+                    .unwrap_or_else(|| panic!("{stem}'s {family} training set is not registered"));
                 assert_eq!(registered.purpose, RegisteredPurpose::Training);
             }
         }
