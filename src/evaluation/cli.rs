@@ -472,17 +472,10 @@ fn run_tables(args: &TablesArgs) -> Result<()> {
 
 /// The `--landmark-params` settings, parsed as a job's `landmarks` object.
 fn landmark_settings(given: Option<&str>) -> Result<LandmarkStageParams> {
-    let text = match given {
-        Some(t) => match t.strip_prefix('@') {
-            Some(path) => std::fs::read_to_string(path)
-                .with_context(|| format!("reading --landmark-params file {path}"))?,
-            None => t.to_string(),
-        },
-        None => return Ok(LandmarkStageParams::from_job_json(None)?),
-    };
-    let raw: serde_json::Value =
-        serde_json::from_str(&text).context("--landmark-params is not JSON")?;
-    Ok(LandmarkStageParams::from_job_json(Some(&raw))?)
+    let raw = given
+        .map(|text| json_argument(text, "--landmark-params"))
+        .transpose()?;
+    Ok(LandmarkStageParams::from_job_json(raw.as_ref())?)
 }
 
 #[cfg(test)]
