@@ -64,6 +64,9 @@ pub struct ResultRow {
     pub qa_roll_margin: Option<f64>,
     /// QA signal: R² of the SPECT counts on the CTA LV myocardium at 0°.
     pub qa_lv_agreement: Option<f64>,
+    /// QA signal: what the CTA RV wall adds to the explanation of the SPECT
+    /// counts (R²) at the best roll: how much roll information the study has.
+    pub qa_roll_signal: Option<f64>,
     /// Wall time of the fine registration (s).
     pub fine_s: Option<f64>,
     /// Wall time of landmarks + coarse registration of this case (s); the same
@@ -196,7 +199,7 @@ impl Metric {
 }
 
 /// Column names of `results.csv`, in order.
-pub const CSV_HEADER: [&str; 28] = [
+pub const CSV_HEADER: [&str; 29] = [
     "case",
     "seed",
     "method",
@@ -221,6 +224,7 @@ pub const CSV_HEADER: [&str; 28] = [
     "qa_roll_gain",
     "qa_roll_margin",
     "qa_lv_agreement",
+    "qa_roll_signal",
     "fine_s",
     "coarse_s",
     "segmentation_s",
@@ -273,6 +277,7 @@ pub fn to_csv(rows: &[ResultRow]) -> String {
             number(r.qa_roll_gain),
             number(r.qa_roll_margin),
             number(r.qa_lv_agreement),
+            number(r.qa_roll_signal),
             number(r.fine_s),
             number(r.coarse_s),
             number(r.segmentation_s),
@@ -421,6 +426,7 @@ pub fn from_csv(text: &str) -> Result<Vec<ResultRow>, EvaluationError> {
             qa_roll_gain: num("qa_roll_gain")?,
             qa_roll_margin: num("qa_roll_margin")?,
             qa_lv_agreement: num("qa_lv_agreement")?,
+            qa_roll_signal: num("qa_roll_signal")?,
             fine_s: num("fine_s")?,
             coarse_s: num("coarse_s")?,
             segmentation_s: num("segmentation_s")?,

@@ -150,12 +150,12 @@ fn review(
     source: &[Point3<f64>],
     target: &[Point3<f64>],
     map: &Transform,
-) {
+) -> Option<qa::Review> {
     let fit = match fit_quality(map, source, target, Some(stage)) {
         Ok(f) => f,
         Err(e) => {
             row.error = Some(format!("QA: {e}"));
-            return;
+            return None;
         }
     };
     let r = qa::assess(
@@ -190,7 +190,9 @@ fn review(
         row.qa_roll_gain = Some(p.gain_at_best);
         row.qa_roll_margin = Some(p.peak_margin);
         row.qa_lv_agreement = Some(p.lv_agreement);
+        row.qa_roll_signal = Some(p.peak_value);
     }
+    Some(r)
 }
 
 /// Rows that all carry the same failure (a case that could not be read or segmented).
@@ -233,6 +235,30 @@ fn for_setting(method: &Method, coarse: bool, settings: &EvaluationSettings) -> 
         })
     } else {
         method.clone()
+    }
+}
+
+/// Writes one row's QA verdict with its whole confidence object (the roll
+/// profile included) as `qa-<method>.json` into the case's debug folder,
+/// when there is one. Debug output: a write failure is logged, not raised.
+fn keep_review(
+    settings: &EvaluationSettings,
+    case: &CaseData,
+    method: &str,
+    review: Option<&qa::Review>,
+) {
+    let (Some(dir), Some(review)) = (&settings.debug_dir, review) else {
+        return;
+    };
+    let path = dir.join(&case.name).join(format!("qa-{method}.json"));
+    let written = serde_json::to_string_pretty(review)
+        .map_err(std::io::Error::other)
+        .and_then(|text| {
+            std::fs::create_dir_all(dir.join(&case.name))?;
+            std::fs::write(&path, text)
+        });
+    if let Err(e) = written {
+        tracing::warn!(path = %path.display(), error = %e, "could not keep the QA verdict");
     }
 }
 
@@ -322,7 +348,8 @@ pub fn evaluate_case(
                 let map = Transform::linear(s.coarse.spect_to_cta.to_matrix());
                 score(&mut row, case, &map);
                 let source = fine_source(&segmented, Some(s));
-                review(&mut row, case, &segmented, s, source, &target, &map);
+                let r = review(&mut row, case, &segmented, s, source, &target, &map);
+                keep_review(settings, case, &row.method, r.as_ref());
             }
             Err(e) => row.error = Some(e.clone()),
         }
@@ -362,7 +389,8 @@ pub fn evaluate_case(
             let map = &fine.spect_to_cta;
             score(&mut row, case, map);
             if let Some(s) = stage_ok {
-                review(&mut row, case, &segmented, s, source, &target, map);
+                let r = review(&mut row, case, &segmented, s, source, &target, map);
+                keep_review(settings, case, &row.method, r.as_ref());
             }
             match &truth_mask {
                 Some(Ok(truth_voxels)) => {

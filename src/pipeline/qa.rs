@@ -409,7 +409,9 @@ pub fn roll_profile(
         hi[a] = (hi[a] + ROLL_BOX_PAD).min(dims[a] - 1);
     }
     // the blood pools are the bright part of each region: split the LV
-    // region's HU halfway between its 10th and 90th percentiles
+    // region's HU halfway between its 10th and 90th percentiles. (Splitting
+    // the RV region at its own percentiles, as its often less enhanced blood
+    // suggests, flagged more correct clinical tuning cases: 36 vs 29 of 50.)
     lv_hu.sort_by(f32::total_cmp);
     let pct = |q: f64| lv_hu[((lv_hu.len() - 1) as f64 * q) as usize];
     let blood = 0.5 * (pct(0.1) + pct(0.9));
@@ -461,14 +463,20 @@ pub fn roll_profile(
                     (s, *m, *r)
                 })
                 .collect();
-            // what the RV wall adds to the LV myocardium's explanation
+            // what the RV wall adds to the LV myocardium's explanation, when
+            // the fitted RV wall looks like RV uptake at all
             let lv_only: Vec<(f64, f64, f64)> =
                 samples.iter().map(|(s, m, _)| (*s, *m, 0.0)).collect();
             let lv = r_squared(&lv_only);
             if *deg == 0.0 {
                 lv_agreement = lv;
             }
-            (r_squared(&samples) - lv).max(0.0)
+            let both = fit_indicators(&samples);
+            if both.rv_plausible() {
+                (both.r_squared - lv).max(0.0)
+            } else {
+                0.0
+            }
         })
         .collect();
     let zero = ROLL_ANGLES_DEG.iter().position(|a| *a == 0.0)?;
@@ -498,12 +506,39 @@ pub fn roll_profile(
     })
 }
 
-/// R² of the least-squares fit `s ≈ c₀ + c₁·m + c₂·r` over `(s, m, r)`
-/// samples; 0 when `s` is constant or the indicators are degenerate.
-pub fn r_squared(samples: &[(f64, f64, f64)]) -> f64 {
+/// The least-squares fit `s ≈ c₀ + c₁·m + c₂·r` of SPECT counts `s` on the
+/// LV-myocardium and RV-wall indicators `m`, `r`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IndicatorFit {
+    /// Share of the counts' variance the fit explains (0 when `s` is
+    /// constant or the indicators are degenerate).
+    pub r_squared: f64,
+    /// `c₁`: counts of the LV myocardium above the rest.
+    pub lv_weight: f64,
+    /// `c₂`: counts of the RV wall above the rest (0 when it does not vary).
+    pub rv_weight: f64,
+}
+
+impl IndicatorFit {
+    /// Whether the fitted RV wall looks like RV uptake: warmer than its
+    /// surroundings and not hotter than the LV myocardium. A colder RV wall,
+    /// or one hotter than the LV, is what hot extracardiac activity (liver,
+    /// bowel) turned onto the RV region produces, not evidence of the roll.
+    pub fn rv_plausible(&self) -> bool {
+        self.rv_weight > 0.0 && self.rv_weight <= self.lv_weight
+    }
+}
+
+/// Fits `s ≈ c₀ + c₁·m + c₂·r` over `(s, m, r)` samples (see [`IndicatorFit`]).
+pub fn fit_indicators(samples: &[(f64, f64, f64)]) -> IndicatorFit {
+    let none = IndicatorFit {
+        r_squared: 0.0,
+        lv_weight: 0.0,
+        rv_weight: 0.0,
+    };
     let n = samples.len() as f64;
     if samples.len() < 3 {
-        return 0.0;
+        return none;
     }
     let mean = samples.iter().fold(Vector3::zeros(), |acc, (s, m, r)| {
         acc + Vector3::new(*s, *m, *r)
@@ -515,18 +550,28 @@ pub fn r_squared(samples: &[(f64, f64, f64)]) -> f64 {
     }
     let total = cov[(0, 0)];
     if total.is_nan() || total <= 0.0 {
-        return 0.0;
+        return none;
     }
     // regress on whichever indicators vary (an absent RV wall leaves one)
     let xx = nalgebra::Matrix2::new(cov[(1, 1)], cov[(1, 2)], cov[(2, 1)], cov[(2, 2)]);
     let xs = nalgebra::Vector2::new(cov[(1, 0)], cov[(2, 0)]);
-    let explained = match xx.try_inverse() {
-        Some(inv) => xs.dot(&(inv * xs)),
-        None if cov[(1, 1)] > 0.0 => xs[0] * xs[0] / cov[(1, 1)],
-        None if cov[(2, 2)] > 0.0 => xs[1] * xs[1] / cov[(2, 2)],
-        None => 0.0,
+    let weights = match xx.try_inverse() {
+        Some(inv) => inv * xs,
+        None if cov[(1, 1)] > 0.0 => nalgebra::Vector2::new(xs[0] / cov[(1, 1)], 0.0),
+        None if cov[(2, 2)] > 0.0 => nalgebra::Vector2::new(0.0, xs[1] / cov[(2, 2)]),
+        None => return none,
     };
-    (explained / total).clamp(0.0, 1.0)
+    IndicatorFit {
+        r_squared: (xs.dot(&weights) / total).clamp(0.0, 1.0),
+        lv_weight: weights[0],
+        rv_weight: weights[1],
+    }
+}
+
+/// R² of the least-squares fit `s ≈ c₀ + c₁·m + c₂·r` over `(s, m, r)`
+/// samples; 0 when `s` is constant or the indicators are degenerate.
+pub fn r_squared(samples: &[(f64, f64, f64)]) -> f64 {
+    fit_indicators(samples).r_squared
 }
 
 #[cfg(test)]
@@ -622,6 +667,39 @@ mod tests {
                     .all(|r| matches!(r, ReviewReason::RollOffPeak | ReviewReason::RollAmbiguous)),
             "{v:?}"
         );
+    }
+
+    /// Counts built exactly as `c0 + lv·m + rv·r` on a fixed indicator layout.
+    fn counts(lv: f64, rv: f64) -> Vec<(f64, f64, f64)> {
+        (0..60)
+            .map(|i| {
+                let (m, r) = match i % 3 {
+                    0 => (1.0, 0.0),
+                    1 => (0.0, 1.0),
+                    _ => (0.0, 0.0),
+                };
+                (7.0 + lv * m + rv * r + 0.01 * f64::from(i % 5), m, r)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn indicator_fit_recovers_the_weights_of_an_exact_linear_model() {
+        let f = fit_indicators(&counts(30.0, 12.0));
+        assert!((f.lv_weight - 30.0).abs() < 0.05, "{f:?}");
+        assert!((f.rv_weight - 12.0).abs() < 0.05, "{f:?}");
+        assert!(f.r_squared > 0.999, "{f:?}");
+        assert!(f.rv_plausible());
+    }
+
+    /// Regression (clinical tuning cohorts, session 8): a roll that turned a
+    /// hot liver onto the RV region, or left the RV wall colder than its
+    /// surroundings, counted as RV agreement because only R² was looked at.
+    #[test]
+    fn cold_rv_wall_or_rv_hotter_than_the_lv_is_not_rv_uptake() {
+        assert!(!fit_indicators(&counts(30.0, -12.0)).rv_plausible());
+        assert!(!fit_indicators(&counts(30.0, 45.0)).rv_plausible());
+        assert!(fit_indicators(&counts(30.0, 30.0)).rv_plausible());
     }
 
     #[test]
