@@ -5,6 +5,7 @@
 #![warn(missing_docs)]
 
 pub mod cancel;
+pub mod cli;
 pub mod config;
 pub mod evaluation;
 pub mod fusion;

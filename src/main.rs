@@ -32,19 +32,19 @@ enum Command {
         report_schema: PathBuf,
     },
     /// Registers a source point file onto a target point file (fine registration).
-    Register(cardiofuse::registration::cli::RegisterArgs),
+    Register(cardiofuse::cli::register::RegisterArgs),
     /// Generate synthetic paired CTA/SPECT studies with ground truth.
-    Phantom(cardiofuse::phantom::cli::PhantomArgs),
+    Phantom(cardiofuse::cli::phantom::PhantomArgs),
     /// Landmarks of both modalities and the coarse SPECT → CTA similarity, as JSON.
-    Landmarks(cardiofuse::landmarks::cli::LandmarksArgs),
+    Landmarks(cardiofuse::cli::landmarks::LandmarksArgs),
     /// Measure against phantom ground truth: `eval --cohort DIR` runs the whole
     /// pipeline on a cohort (the paper's Tables 1 and 2); `eval segmentation` the U-Nets.
-    Eval(Box<cardiofuse::evaluation::cli::EvalArgs>),
+    Eval(Box<cardiofuse::cli::eval::EvalArgs>),
     /// Segmentation model tooling (training data export).
     Segmentation {
         /// What to do.
         #[command(subcommand)]
-        what: cardiofuse::segmentation::cli::SegmentationCommand,
+        what: cardiofuse::cli::segmentation::SegmentationCommand,
     },
 }
 
@@ -59,11 +59,11 @@ fn main() -> anyhow::Result<()> {
                 &cardiofuse::pipeline::job_report::report_schema_json()?,
             )
         }
-        Command::Register(args) => cardiofuse::registration::cli::run(args),
-        Command::Phantom(args) => cardiofuse::phantom::cli::run(args),
-        Command::Landmarks(args) => cardiofuse::landmarks::cli::run(args),
-        Command::Eval(args) => cardiofuse::evaluation::cli::run(*args),
-        Command::Segmentation { what } => cardiofuse::segmentation::cli::run(&what),
+        Command::Register(args) => cardiofuse::cli::register::run(args),
+        Command::Phantom(args) => cardiofuse::cli::phantom::run(args),
+        Command::Landmarks(args) => cardiofuse::cli::landmarks::run(args),
+        Command::Eval(args) => cardiofuse::cli::eval::run(*args),
+        Command::Segmentation { what } => cardiofuse::cli::segmentation::run(&what),
     }
 }
 

@@ -764,13 +764,13 @@ struct TestCli {
 
 #[derive(clap::Subcommand)]
 enum TestCommand {
-    Phantom(phantom::cli::PhantomArgs),
+    Phantom(cardiofuse::cli::phantom::PhantomArgs),
 }
 
 fn run_cli(args: &[&str]) {
     use clap::Parser;
     let TestCommand::Phantom(a) = TestCli::parse_from(args).command;
-    phantom::cli::run(a).unwrap();
+    cardiofuse::cli::phantom::run(a).unwrap();
 }
 
 #[test]

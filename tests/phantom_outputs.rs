@@ -108,12 +108,12 @@ struct TestCli {
 
 #[derive(clap::Subcommand)]
 enum TestCommand {
-    Phantom(phantom::cli::PhantomArgs),
+    Phantom(cardiofuse::cli::phantom::PhantomArgs),
 }
 
 fn run_cli(args: &[&str]) {
     let TestCommand::Phantom(a) = TestCli::parse_from(args).command;
-    phantom::cli::run(a).unwrap();
+    cardiofuse::cli::phantom::run(a).unwrap();
 }
 
 #[test]

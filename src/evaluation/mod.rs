@@ -8,7 +8,7 @@
 //! - [`dice`]: the SPECT myocardium pulled onto the CTA grid, and Dice.
 //! - [`results`]: one row per case × method × setting; `results.csv`.
 //! - [`stats`], [`tables`], [`plot`]: mean ± sd, `tables.md`, box plots.
-//! - [`cli`]: `cardiofuse eval`.
+//! - `cardiofuse eval` is [`crate::cli::eval`].
 //!
 //! The figures, per row (all in CTA world, mm and degrees):
 //!
@@ -23,7 +23,6 @@
 //! - **time**: wall time of the fine registration alone.
 
 pub mod case;
-pub mod cli;
 pub mod dice;
 pub mod leakage;
 pub mod plot;

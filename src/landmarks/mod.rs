@@ -26,7 +26,6 @@
 
 pub mod bezier;
 pub mod circle;
-pub mod cli;
 pub mod cta;
 mod debug;
 pub mod junction;

@@ -11,7 +11,6 @@
 
 pub mod anatomy;
 pub(crate) mod blur;
-pub mod cli;
 pub mod clinical;
 pub mod config;
 pub mod coronary;

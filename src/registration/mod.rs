@@ -4,7 +4,6 @@
 //! [`Transform`] mapping source-world to target-world out, with [`Diagnostics`].
 
 pub mod bcpd;
-pub mod cli;
 pub mod clureg;
 pub mod coarse;
 pub mod cpd;

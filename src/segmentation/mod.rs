@@ -9,10 +9,9 @@
 //!   orientation), long-axis polar images ([`polar`]).
 //! - [`morphology`]: largest component, hole filling; [`surface`]: point clouds.
 //! - [`evaluate`]: Dice and surface distance against the phantom's truth.
-//! - [`cli`]: `cardiofuse eval segmentation`, `cardiofuse segmentation dataset`.
+//! - `cardiofuse eval segmentation` and `cardiofuse segmentation dataset` are [`crate::cli::segmentation`].
 
 pub mod card;
-pub mod cli;
 pub mod cohort;
 pub mod cta;
 pub mod dataset;

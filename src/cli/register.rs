@@ -1,7 +1,8 @@
 //! `cardiofuse register`: runs one fine registration on point files and
 //! writes the result as JSON, optionally mapping extra point files through it.
 
-use super::{Method, Registration, Stage, Transform};
+use super::json_argument;
+use crate::registration::{Method, Registration, Stage, Transform};
 use crate::cancel::CancelFlag;
 use crate::pointcloud::{read_points, write_points};
 use anyhow::{bail, Context};
@@ -38,21 +39,6 @@ pub struct RegisterArgs {
     /// Worker threads for the registration (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-}
-
-/// A JSON command-line value, given inline or as `@FILE` (read from that
-/// file); `flag` names the option in the errors.
-///
-/// # Errors
-/// An unreadable file or text that is not JSON.
-pub fn json_argument(text: &str, flag: &str) -> anyhow::Result<Value> {
-    let body = match text.strip_prefix('@') {
-        Some(path) => {
-            std::fs::read_to_string(path).with_context(|| format!("reading {flag} file {path}"))?
-        }
-        None => text.to_string(),
-    };
-    serde_json::from_str(&body).with_context(|| format!("{flag} is not valid JSON"))
 }
 
 /// Runs `cardiofuse register`.

@@ -3,10 +3,10 @@
 //! dataset` (network-ready training samples). `training/make_models.py` calls
 //! both; their flags are part of that script's contract.
 
-use super::cohort::{evaluate_cohort, export_training_data, CaseSource};
-use super::dataset::{check_training_spec, TrainingSpec};
-use super::{Models, ModelsConfig, OrtRuntime, SegmentOptions};
-use crate::phantom::cli::FamilyArg;
+use crate::segmentation::cohort::{evaluate_cohort, export_training_data, CaseSource};
+use crate::segmentation::dataset::{check_training_spec, TrainingSpec};
+use crate::segmentation::{Models, ModelsConfig, OrtRuntime, SegmentOptions};
+use super::phantom::FamilyArg;
 use crate::phantom::Preset;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
@@ -127,7 +127,7 @@ pub struct DatasetArgs {
 /// Runtime or model loading failures, unreadable cases, unwritable `--out`.
 pub fn run_eval(args: &EvalSegmentationArgs) -> Result<()> {
     let source = args.cases.source()?;
-    crate::evaluation::cli::check_segmentation_cases(&source, &[&args.cta_card, &args.spect_card])?;
+    super::eval::check_segmentation_cases(&source, &[&args.cta_card, &args.spect_card])?;
     let config = ModelsConfig {
         ort_dylib_path: args.ort_dylib_path.clone(),
         cta_card: args.cta_card.clone(),

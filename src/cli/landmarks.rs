@@ -2,8 +2,8 @@
 //! SPECT → CTA similarity from point files, as JSON (for debugging and
 //! external evaluation), optionally with the debug picture.
 
-use super::cta::{self, CtaLandmarks};
-use super::spect::{self, SpectLandmarks};
+use crate::landmarks::cta::{self, CtaLandmarks};
+use crate::landmarks::spect::{self, SpectLandmarks};
 use crate::metrics::{surface_residual, SurfaceResidual};
 use crate::pipeline::LandmarkStageParams;
 use crate::pointcloud::read_points;
@@ -79,7 +79,7 @@ pub fn run(args: LandmarksArgs) -> anyhow::Result<()> {
         None => None,
     };
     if image.is_some() && raw.pointer("/spect/septum").is_none() {
-        params.spect.septum = super::spect::SeptumCue::patient_frame();
+        params.spect.septum = spect::SeptumCue::patient_frame();
     }
     let cta_lv = read_points(&args.cta_lv)?;
     let cta_rv = read_points(&args.cta_rv)?;
@@ -129,7 +129,7 @@ pub fn run(args: LandmarksArgs) -> anyhow::Result<()> {
         None => println!("{json}"),
     }
     if let Some(path) = &args.debug_png {
-        let png = super::debug_png(&cta_lv, &cta_rv, &spect_lv, &cta, &spect, Some(&coarse));
+        let png = crate::landmarks::debug_png(&cta_lv, &cta_rv, &spect_lv, &cta, &spect, Some(&coarse));
         std::fs::write(path, png).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())

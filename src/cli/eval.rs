@@ -2,22 +2,22 @@
 //! runs the cohort evaluation; `eval segmentation …` measures the U-Nets;
 //! `eval tables --results FILE` redraws the tables and plots from a CSV.
 
-use super::case::{list_cases, CohortCase};
-use super::leakage::{
+use crate::evaluation::case::{list_cases, CohortCase};
+use crate::evaluation::leakage::{
     check_cohort, default_registry_path, read_case_patient, CasePatient, CohortRegistry, Patient,
     Purpose, TrainingSet,
 };
-use super::results::{from_csv, ResultRow};
-use super::run::{evaluate_cohort, CaseOutcome, EvaluationSettings, GivenParams};
-use super::tables::display_name;
-use super::write_outputs;
+use crate::evaluation::results::{from_csv, ResultRow};
+use crate::evaluation::run::{evaluate_cohort, CaseOutcome, EvaluationSettings, GivenParams};
+use crate::evaluation::tables::display_name;
+use crate::evaluation::write_outputs;
 use crate::phantom::cohort_case_seed;
 use crate::phantom::output::files;
 use crate::pipeline::LandmarkStageParams;
-use crate::registration::cli::json_argument;
+use super::json_argument;
 use crate::registration::Method;
 use crate::segmentation::card::ModelCard;
-use crate::segmentation::cli::EvalSegmentationArgs;
+use super::segmentation::EvalSegmentationArgs;
 use crate::segmentation::cohort::CaseSource;
 use crate::segmentation::{ModelPool, ModelsConfig, OrtRuntime};
 use anyhow::{bail, Context, Result};
@@ -198,7 +198,7 @@ pub fn parse_methods(spec: &str) -> Result<Vec<Method>> {
 /// Bad arguments, an unusable cohort, runtime/model loading failures, unwritable output.
 pub fn run(args: EvalArgs) -> Result<()> {
     match (args.command, args.cohort) {
-        (Some(EvalCommand::Segmentation(a)), _) => crate::segmentation::cli::run_eval(&a),
+        (Some(EvalCommand::Segmentation(a)), _) => super::segmentation::run_eval(&a),
         (Some(EvalCommand::Cohort(a)), _) | (None, Some(a)) => run_cohort(&a),
         (Some(EvalCommand::Tables(a)), _) => run_tables(&a),
         (None, None) => bail!("give --cohort DIR, or a subcommand (see --help)"),

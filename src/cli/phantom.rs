@@ -1,7 +1,7 @@
 //! `cardiofuse phantom …`: generate one study or a cohort.
 
-use super::output::{write_study, OutputFormat};
-use super::{cohort_case_seed, generate, Family, PhantomConfig, Preset};
+use crate::phantom::output::{write_study, OutputFormat};
+use crate::phantom::{cohort_case_seed, generate, Family, PhantomConfig, Preset};
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use std::path::PathBuf;
