@@ -18,8 +18,8 @@
 
 use cardiofuse::imaging::{write_nifti_gz, Geometry, Volume};
 use cardiofuse::phantom::{self, cohort_case_seed, Anatomy, PhantomConfig, Preset};
-use cardiofuse::segmentation::dataset::{cohort_cases, LabelledCase};
-use cardiofuse::segmentation::evaluate::{dice, surface_distance};
+use cardiofuse::evaluation::segmentation::dataset::{cohort_cases, LabelledCase};
+use cardiofuse::evaluation::segmentation::evaluate::{dice, surface_distance};
 use cardiofuse::segmentation::slices::{AxialSlicing, SliceFrame};
 use cardiofuse::segmentation::surface::surface_points;
 use cardiofuse::segmentation::{

@@ -18,7 +18,7 @@ use super::json_argument;
 use crate::registration::Method;
 use crate::segmentation::card::ModelCard;
 use super::segmentation::EvalSegmentationArgs;
-use crate::segmentation::cohort::CaseSource;
+use crate::evaluation::segmentation::cohort::CaseSource;
 use crate::segmentation::{ModelPool, ModelsConfig, OrtRuntime};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
@@ -412,7 +412,7 @@ fn check_cohort_use(
 pub fn check_segmentation_cases(source: &CaseSource, cards: &[&PathBuf]) -> Result<()> {
     let (dir, patients): (PathBuf, Vec<CasePatient>) = match source {
         CaseSource::Folder(dir) => {
-            let patients = crate::segmentation::dataset::cohort_cases(dir)?
+            let patients = crate::evaluation::segmentation::dataset::cohort_cases(dir)?
                 .iter()
                 .map(|case| {
                     let name = case

@@ -3,8 +3,8 @@
 //! dataset` (network-ready training samples). `training/make_models.py` calls
 //! both; their flags are part of that script's contract.
 
-use crate::segmentation::cohort::{evaluate_cohort, export_training_data, CaseSource};
-use crate::segmentation::dataset::{check_training_spec, TrainingSpec};
+use crate::evaluation::segmentation::cohort::{evaluate_cohort, export_training_data, CaseSource};
+use crate::evaluation::segmentation::dataset::{check_training_spec, TrainingSpec};
 use crate::segmentation::{Models, ModelsConfig, OrtRuntime, SegmentOptions};
 use super::phantom::FamilyArg;
 use crate::phantom::Preset;

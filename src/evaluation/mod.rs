@@ -7,6 +7,7 @@
 //! - [`run`]: the pipeline per case and the parallel loop over cases.
 //! - [`dice`]: the SPECT myocardium pulled onto the CTA grid, and Dice.
 //! - [`results`]: one row per case × method × setting; `results.csv`.
+//! - [`segmentation`]: the U-Nets' training export and evaluation.
 //! - [`stats`], [`tables`], [`plot`]: mean ± sd, `tables.md`, box plots.
 //! - `cardiofuse eval` is [`crate::cli::eval`].
 //!
@@ -28,6 +29,7 @@ pub mod leakage;
 pub mod plot;
 pub mod results;
 pub mod run;
+pub mod segmentation;
 pub mod stats;
 pub mod tables;
 

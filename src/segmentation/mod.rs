@@ -8,14 +8,12 @@
 //! - [`spect`]: SPECT LV frame ([`lv_frame`], found by [`lv_locate`] in any grid
 //!   orientation), long-axis polar images ([`polar`]).
 //! - [`morphology`]: largest component, hole filling; [`surface`]: point clouds.
-//! - [`evaluate`]: Dice and surface distance against the phantom's truth.
+//! - Training export and the models' evaluation against the phantom are
+//!   [`crate::evaluation::segmentation`].
 //! - `cardiofuse eval segmentation` and `cardiofuse segmentation dataset` are [`crate::cli::segmentation`].
 
 pub mod card;
-pub mod cohort;
 pub mod cta;
-pub mod dataset;
-pub mod evaluate;
 pub mod locate;
 pub mod lv_frame;
 pub mod lv_locate;

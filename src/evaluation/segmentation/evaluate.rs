@@ -1,6 +1,6 @@
 //! Segmentation quality against ground truth: Dice per label and surface distance.
 
-use super::surface::surface_points;
+use crate::segmentation::surface::surface_points;
 use crate::imaging::Volume;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::Point3;

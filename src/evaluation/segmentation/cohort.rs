@@ -1,18 +1,18 @@
 //! Whole-cohort tools: export training samples, and evaluate the models against
 //! the phantom's truth (Dice per class, epicardial surface distance, timings).
 
-use super::cta::{segment_cta, CTA_LV_LABEL, CTA_RV_LABEL};
+use crate::segmentation::cta::{segment_cta, CTA_LV_LABEL, CTA_RV_LABEL};
 use super::dataset::{
     cohort_cases, cta_samples, spect_samples, write_samples, DatasetError, LabelledCase, LvTruth,
     Samples, TrainingSpec,
 };
 use super::evaluate::{dice, surface_distance, SurfaceDistance};
-use super::polar::{epicardial_boundary, sample_polar_stack, PolarGrid};
-use super::runtime::{ModelVersion, Models};
-use super::spect::spect_polar_grid;
-use super::spect::{segment_spect, SPECT_LV_LABEL};
-use super::surface::surface_points;
-use super::SegmentOptions;
+use crate::segmentation::polar::{epicardial_boundary, sample_polar_stack, PolarGrid};
+use crate::segmentation::runtime::{ModelVersion, Models};
+use crate::segmentation::spect::spect_polar_grid;
+use crate::segmentation::spect::{segment_spect, SPECT_LV_LABEL};
+use crate::segmentation::surface::surface_points;
+use crate::segmentation::SegmentOptions;
 use crate::phantom::{Family, Preset};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
@@ -101,7 +101,7 @@ pub fn export_training_data(
         source,
     };
     std::fs::create_dir_all(out).map_err(write_err)?;
-    let empty = |s: &super::card::InputSpec| Samples {
+    let empty = |s: &crate::segmentation::card::InputSpec| Samples {
         count: 0,
         height: s.input_size[0],
         width: s.input_size[1],
@@ -219,7 +219,7 @@ fn mean(values: impl Iterator<Item = Option<f64>>) -> Option<f64> {
 /// myocardium sampled on the same polar images, outer boundary of each row.
 fn spect_truth_epicardium(
     case: &LabelledCase,
-    frame: &super::LvFrame,
+    frame: &crate::segmentation::LvFrame,
     grid: &PolarGrid,
 ) -> Vec<Point3<f64>> {
     let truth = case
@@ -230,7 +230,7 @@ fn spect_truth_epicardium(
 }
 
 /// Axis angle (degrees) and apex distance (mm) of a found LV frame from the truth.
-pub fn frame_error(frame: &super::LvFrame, truth: &LvTruth) -> (f64, f64) {
+pub fn frame_error(frame: &crate::segmentation::LvFrame, truth: &LvTruth) -> (f64, f64) {
     let true_axis = (truth.base_centre - truth.apex).normalize();
     let angle = frame
         .axis
