@@ -43,7 +43,7 @@ use crate::registration::bcpd::downsample::{self, DownsampleMethod};
 use crate::registration::bcpd::kernel_field::{Kernel, KernelExpansionField};
 use crate::registration::bcpd::normalize::Normalization;
 use crate::registration::gmm::{EStepMode, GaussianMixture};
-use crate::registration::icp::{invalid, rms_residual, validate_inputs};
+use crate::registration::checks::{invalid, rms_residual, validate_inputs};
 use crate::registration::transform::affine_matrix;
 use crate::registration::{Diagnostics, Registrar, Registration, RegistrationError, Transform};
 use nalgebra::{DMatrix, Matrix3, Point3, Vector3};

@@ -28,7 +28,7 @@
 use crate::cancel::CancelFlag;
 use crate::pointcloud::KdTree;
 use crate::registration::gmm::{EStepMode, GaussianMixture};
-use crate::registration::icp::{invalid, rms_residual, validate_inputs};
+use crate::registration::checks::{invalid, rms_residual, validate_inputs};
 use crate::registration::{
     Diagnostics, DisplacementField, Registrar, Registration, RegistrationError, Transform,
 };

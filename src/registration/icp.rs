@@ -2,10 +2,11 @@
 //! et al. 2002) and distance rejection; the correspondence loop is shared
 //! with scaled ICP ([`super::sicp`]).
 
+use super::checks::{invalid, rms_residual, validate_inputs};
 use super::procrustes::WeightedMoments;
 use super::{Diagnostics, Registrar, Registration, RegistrationError, Similarity, Transform};
 use crate::cancel::CancelFlag;
-use crate::pointcloud::{self, KdTree};
+use crate::pointcloud::KdTree;
 use nalgebra::Point3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -65,13 +66,6 @@ impl LoopSettings {
             }
         }
         Ok(())
-    }
-}
-
-pub(crate) fn invalid(name: &'static str, reason: &str) -> RegistrationError {
-    RegistrationError::InvalidParameter {
-        name,
-        reason: reason.into(),
     }
 }
 
@@ -179,27 +173,6 @@ where
         iterations: settings.max_iterations,
         converged: false,
     })
-}
-
-/// RMS nearest-target distance (mm) of every source point moved by `map`.
-pub(crate) fn rms_residual(tree: &KdTree, source: &[Point3<f64>], map: &Transform) -> f64 {
-    let sum: f64 = source
-        .par_iter()
-        .with_min_len(256)
-        .map(|p| tree.nearest(&map.apply(p)).distance_squared)
-        .sum();
-    (sum / source.len() as f64).sqrt()
-}
-
-/// Validates both clouds for a method needing `needed` source points.
-pub(crate) fn validate_inputs(
-    source: &[Point3<f64>],
-    target: &[Point3<f64>],
-    needed: usize,
-) -> Result<(), RegistrationError> {
-    pointcloud::validate(source, "source", needed)?;
-    pointcloud::validate(target, "target", needed)?;
-    Ok(())
 }
 
 /// Runs the shared loop with `fit` and wraps the outcome with diagnostics.

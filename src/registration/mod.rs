@@ -4,6 +4,7 @@
 //! [`Transform`] mapping source-world to target-world out, with [`Diagnostics`].
 
 pub mod bcpd;
+pub(crate) mod checks;
 pub mod clureg;
 pub mod coarse;
 pub mod cpd;

@@ -15,7 +15,8 @@
 //! widened by `scale_margin` (both clouds cover the same organ, so the true
 //! scale lies near these ratios).
 
-use super::icp::{invalid, register_with_fit, LoopSettings};
+use super::checks::invalid;
+use super::icp::{register_with_fit, LoopSettings};
 use super::{Registrar, Registration, RegistrationError};
 use crate::cancel::CancelFlag;
 use crate::pointcloud::{self, Pca};

@@ -33,7 +33,7 @@ pub use kernel_field::{Kernel, KernelExpansionField};
 
 use crate::cancel::CancelFlag;
 use crate::pointcloud::KdTree;
-use crate::registration::icp::{rms_residual, validate_inputs};
+use crate::registration::checks::{rms_residual, validate_inputs};
 use crate::registration::transform::affine_matrix;
 use crate::registration::{Diagnostics, Registrar, Registration, RegistrationError, Transform};
 use estep::{match_points, LocalPairs, NystromBuffers, Products};

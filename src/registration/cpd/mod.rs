@@ -20,7 +20,7 @@ pub use affine::CpdAffine;
 pub use rigid::CpdRigid;
 
 use super::gmm::{EStepMode, GaussianMixture, PairCache, Tiles};
-use super::icp::{invalid, rms_residual, validate_inputs};
+use super::checks::{invalid, rms_residual, validate_inputs};
 use super::procrustes::WeightedMoments;
 use super::{affine_matrix, Diagnostics, Registration, RegistrationError, Transform};
 use crate::cancel::CancelFlag;
