@@ -41,7 +41,7 @@ use crate::cancel::CancelFlag;
 use crate::pointcloud::KdTree;
 use crate::registration::bcpd::downsample::{self, DownsampleMethod};
 use crate::registration::bcpd::kernel_field::{Kernel, KernelExpansionField};
-use crate::registration::bcpd::normalize::Normalization;
+use crate::registration::normalise::{Normalisation, Spread};
 use crate::registration::gmm::{EStepMode, GaussianMixture};
 use crate::registration::checks::{invalid, rms_residual, validate_inputs};
 use crate::registration::transform::affine_matrix;
@@ -362,16 +362,11 @@ impl Registrar for CluReg {
         let start = Instant::now();
         self.validate()?;
         validate_inputs(source, target, 4)?;
-        // the reference scales by the RMS point norm, √3 × the per-coordinate RMS
+        // the reference scales by the RMS point norm
         let frame = |c: &[Point3<f64>], name: &str| {
-            Normalization::of(c)
-                .map(|n| Normalization {
-                    mean: n.mean,
-                    scale: n.scale * 3f64.sqrt(),
-                })
-                .ok_or_else(|| {
-                    RegistrationError::Degenerate(format!("the {name} cloud has no spatial spread"))
-                })
+            Normalisation::of(c, Spread::PointRms).ok_or_else(|| {
+                RegistrationError::Degenerate(format!("the {name} cloud has no spatial spread"))
+            })
         };
         let frame_y = frame(source, "source")?;
         let frame_x = frame(target, "target")?;
@@ -400,10 +395,7 @@ impl Registrar for CluReg {
         let out = self.solve(&x, &y, &nys, cancel)?;
 
         // field in the shifted normalised source frame: p̃ = (p − μ_y)/s_y + shift
-        let field_frame = Normalization {
-            mean: frame_y.mean - shift * frame_y.scale,
-            scale: frame_y.scale,
-        };
+        let field_frame = frame_y.centred_at(frame_y.centre - shift * frame_y.scale);
         let coefficients = &nys.extension * &out.qtw;
         let field = KernelExpansionField::new(
             "clureg",
@@ -423,7 +415,7 @@ impl Registrar for CluReg {
         // p ↦ s_x·p̃ + μ_x after the displacement
         let ratio = frame_x.scale / frame_y.scale;
         let linear = Matrix3::identity() * ratio;
-        let translation = frame_x.mean - linear * field_frame.mean;
+        let translation = frame_x.centre - linear * field_frame.centre;
         let transform = Transform::displacement(Arc::new(field))
             .then(Transform::linear(affine_matrix(&linear, &translation)));
         let target_tree =
@@ -469,7 +461,7 @@ mod tests {
     fn clureg_field_reproduces_the_low_rank_displacement_at_the_source_points() {
         let (source, _) = deformed_pair(300, 0, 32);
         let kernel = Kernel::LaplacianL1 { theta: 0.5 };
-        let frame = Normalization::of(&source).unwrap();
+        let frame = Normalisation::of(&source, Spread::CoordinateRms).unwrap();
         let y = frame.forward_all(&source);
         let nys = Nystrom::new(&y, kernel, kmeans(&y, 60, 5, 1));
         let w = DMatrix::from_fn(300, 3, |i, d| ((i * 7 + d * 3) % 11) as f64 * 0.01 - 0.05);
@@ -501,7 +493,9 @@ mod tests {
     #[test]
     fn nystrom_factor_approximates_the_laplacian_gram_matrix() {
         let (source, _) = deformed_pair(200, 0, 33);
-        let y = Normalization::of(&source).unwrap().forward_all(&source);
+        let y = Normalisation::of(&source, Spread::CoordinateRms)
+            .unwrap()
+            .forward_all(&source);
         let kernel = Kernel::LaplacianL1 { theta: 0.5 };
         // every point a landmark: the factorisation is exact up to the eigenvalue floor
         let nys = Nystrom::new(&y, kernel, y.clone());

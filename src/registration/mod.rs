@@ -12,6 +12,7 @@ pub mod ffd;
 pub mod gmm;
 pub mod icp;
 pub mod method;
+pub(crate) mod normalise;
 pub mod procrustes;
 pub mod sicp;
 #[cfg(test)]

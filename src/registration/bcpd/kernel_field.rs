@@ -6,7 +6,7 @@
 //! live in the normalised source frame the method worked in; the field maps
 //! mm in, mm out.
 
-use super::normalize::Normalization;
+use crate::registration::normalise::Normalisation;
 use crate::registration::gmm::exp_nonpositive;
 use crate::registration::DisplacementField;
 use nalgebra::{Point3, Vector3};
@@ -44,7 +44,7 @@ impl Kernel {
 pub struct KernelExpansionField {
     method: &'static str,
     kernel: Kernel,
-    frame: Normalization,
+    frame: Normalisation,
     centres: Vec<Point3<f64>>,
     coefficients: Vec<Vector3<f64>>,
 }
@@ -54,7 +54,7 @@ impl KernelExpansionField {
     pub(crate) fn new(
         method: &'static str,
         kernel: Kernel,
-        frame: Normalization,
+        frame: Normalisation,
         centres: Vec<Point3<f64>>,
         coefficients: Vec<Vector3<f64>>,
     ) -> Self {
@@ -100,7 +100,7 @@ impl DisplacementField for KernelExpansionField {
             "kernel": kind,
             "width_normalised": width,
             "frame": {
-                "mean_mm": [self.frame.mean.x, self.frame.mean.y, self.frame.mean.z],
+                "mean_mm": [self.frame.centre.x, self.frame.centre.y, self.frame.centre.z],
                 "scale_mm": self.frame.scale,
             },
             "formula": "u(p) = scale_mm * sum_k kernel((p - mean_mm)/scale_mm, c_k) a_k",

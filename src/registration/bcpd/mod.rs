@@ -25,7 +25,6 @@
 pub mod downsample;
 mod estep;
 pub mod kernel_field;
-pub(crate) mod normalize;
 mod prior;
 
 pub use downsample::DownsampleMethod;
@@ -38,7 +37,7 @@ use crate::registration::transform::affine_matrix;
 use crate::registration::{Diagnostics, Registrar, Registration, RegistrationError, Transform};
 use estep::{match_points, LocalPairs, NystromBuffers, Products};
 use nalgebra::{Matrix3, Point3, Vector3};
-use normalize::Normalization;
+use crate::registration::normalise::{Normalisation, Spread};
 use prior::Prior;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -458,10 +457,10 @@ impl Bcpd {
         validate_inputs(source, target, MIN_POINTS)?;
         let degenerate =
             |c: &str| RegistrationError::Degenerate(format!("the {c} cloud has no spatial spread"));
-        let frame_x = Normalization::of(target).ok_or_else(|| degenerate("target"))?;
+        let frame_x = Normalisation::of(target, Spread::CoordinateRms).ok_or_else(|| degenerate("target"))?;
         let frame_y = match p.normalization {
             BcpdNormalization::Separate => {
-                Normalization::of(source).ok_or_else(|| degenerate("source"))?
+                Normalisation::of(source, Spread::CoordinateRms).ok_or_else(|| degenerate("source"))?
             }
             BcpdNormalization::Target => frame_x,
         };
@@ -481,7 +480,7 @@ impl Bcpd {
         );
         // p ↦ σ_x (s R (p − μ_y)/σ_y + t) + μ_x
         let a = sol.rotation * (frame_x.scale * sol.scale / frame_y.scale);
-        let b = frame_x.scale * sol.translation + frame_x.mean - a * frame_y.mean;
+        let b = frame_x.scale * sol.translation + frame_x.centre - a * frame_y.centre;
         let transform =
             Transform::displacement(Arc::new(field)).then(Transform::linear(affine_matrix(&a, &b)));
         let target_tree =

@@ -21,6 +21,7 @@ pub use rigid::CpdRigid;
 
 use super::gmm::{EStepMode, GaussianMixture, PairCache, Tiles};
 use super::checks::{invalid, rms_residual, validate_inputs};
+use super::normalise::{Normalisation, Spread};
 use super::procrustes::WeightedMoments;
 use super::{affine_matrix, Diagnostics, Registration, RegistrationError, Transform};
 use crate::cancel::CancelFlag;
@@ -80,45 +81,30 @@ impl EmSettings {
     }
 }
 
-/// Centring and common scaling of both clouds.
-struct Normalisation {
-    source_centre: Vector3<f64>,
-    target_centre: Vector3<f64>,
-    length: f64,
+/// CPD's frames: each cloud centred on its own centroid, both scaled by the
+/// target's spread measured as [`Spread::PointRms`] (Myronenko & Song).
+struct Frames {
+    source: Normalisation,
+    target: Normalisation,
 }
 
-impl Normalisation {
+impl Frames {
     fn of(source: &[Point3<f64>], target: &[Point3<f64>]) -> Result<Self, RegistrationError> {
-        let (Some(cs), Some(ct)) = (centroid(source), centroid(target)) else {
+        let Some(cs) = centroid(source).filter(|_| !target.is_empty()) else {
             return Err(RegistrationError::Degenerate("empty cloud".into()));
         };
-        let mean_sq =
-            target.iter().map(|p| (p - ct).norm_squared()).sum::<f64>() / target.len() as f64;
-        let length = mean_sq.sqrt();
-        if length.is_nan() || length <= 0.0 {
-            return Err(RegistrationError::Degenerate(
-                "all target points coincide".into(),
-            ));
-        }
-        Ok(Normalisation {
-            source_centre: cs.coords,
-            target_centre: ct.coords,
-            length,
+        let target = Normalisation::of(target, Spread::PointRms).ok_or_else(|| {
+            RegistrationError::Degenerate("all target points coincide".into())
+        })?;
+        Ok(Frames {
+            source: target.centred_at(cs.coords),
+            target,
         })
     }
 
-    fn source(&self, points: &[Point3<f64>]) -> Vec<Point3<f64>> {
-        points
-            .iter()
-            .map(|p| Point3::from((p.coords - self.source_centre) / self.length))
-            .collect()
-    }
-
-    fn target(&self, points: &[Point3<f64>]) -> Vec<Point3<f64>> {
-        points
-            .iter()
-            .map(|p| Point3::from((p.coords - self.target_centre) / self.length))
-            .collect()
+    /// The common unit length (mm).
+    fn length(&self) -> f64 {
+        self.target.scale
     }
 
     /// World map of the normalised `ŷ ↦ B ŷ + τ`.
@@ -127,7 +113,7 @@ impl Normalisation {
         linear: &Matrix3<f64>,
         translation: &Vector3<f64>,
     ) -> (Matrix3<f64>, Vector3<f64>) {
-        let t = self.target_centre + self.length * translation - linear * self.source_centre;
+        let t = self.target.centre + self.length() * translation - linear * self.source.centre;
         (*linear, t)
     }
 }
@@ -151,12 +137,12 @@ where
     let start = Instant::now();
     settings.check()?;
     validate_inputs(source, target, needed)?;
-    let norm = Normalisation::of(source, target)?;
-    let y = norm.source(source);
-    let x = norm.target(target);
+    let norm = Frames::of(source, target)?;
+    let y = norm.source.forward_all(source);
+    let x = norm.target.forward_all(target);
     let (n, m) = (x.len() as f64, y.len() as f64);
     let mut sigma2 = match settings.sigma2 {
-        Some(s) => s / (norm.length * norm.length),
+        Some(s) => s / (norm.length() * norm.length()),
         // Σₘₙ |xₙ − yₘ|² / (D N M) with both clouds centred
         None => {
             (x.iter().map(|p| p.coords.norm_squared()).sum::<f64>() / n
@@ -268,7 +254,7 @@ where
             method: method.to_string(),
             iterations,
             converged,
-            final_sigma2: Some(sigma2 * norm.length * norm.length),
+            final_sigma2: Some(sigma2 * norm.length() * norm.length()),
             final_rmse_mm: Some(final_rmse_mm),
             elapsed_s: start.elapsed().as_secs_f64(),
             source_points: source.len(),
