@@ -3,9 +3,10 @@
 
 pub mod problem;
 pub mod runner;
-pub mod state;
 pub mod worker;
 
 pub use runner::{JobRunner, PipelineRunner};
-pub use state::JobState;
+// the state machine is persisted by the store, which must not import the
+// job system; it lives there and is re-exported here
+pub use crate::store::JobState;
 pub use worker::JobSystem;

@@ -8,7 +8,7 @@
 use super::artifacts::ArtifactRecord;
 use super::studies::Modality;
 use super::{from_json, Store, StoreError};
-use crate::jobs::JobState;
+use super::JobState;
 use sqlx::{Sqlite, Transaction};
 use uuid::Uuid;
 

@@ -9,6 +9,7 @@
 pub mod artifacts;
 pub mod blobs;
 pub mod clock;
+pub mod job_state;
 pub mod jobs;
 pub mod pacs;
 pub mod studies;
@@ -20,6 +21,7 @@ use std::path::Path;
 use std::time::Duration;
 
 pub use blobs::Layout;
+pub use job_state::JobState;
 
 /// How long a connection waits for a competing writer before `SQLITE_BUSY`.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
