@@ -16,7 +16,7 @@
 
 mod segmentation_support;
 
-use cardiofuse::evaluation::{from_csv, Metric, ResultRow};
+use cardiofuse::evaluation::{from_csv, Score, ResultRow};
 use segmentation_support::{model_dir, ort_library};
 use std::process::Command;
 
@@ -49,7 +49,7 @@ fn write_small_cohort(cohort: &std::path::Path, count: u32, seed: u64) {
     );
 }
 
-fn of(rows: &[ResultRow], method: &str, coarse: bool, metric: Metric) -> Vec<f64> {
+fn of(rows: &[ResultRow], method: &str, coarse: bool, metric: Score) -> Vec<f64> {
     let mut v: Vec<f64> = rows
         .iter()
         .filter(|r| r.method == method && r.coarse == coarse)
@@ -105,8 +105,8 @@ fn eval_on_three_small_phantoms_writes_results_tables_and_plots_with_finite_metr
     for r in &rows {
         assert!(r.error.is_none(), "{r:?}");
         let coarse_only = r.method == "coarse";
-        for m in Metric::ALL {
-            if coarse_only && matches!(m, Metric::Time | Metric::Dice) {
+        for m in Score::ALL {
+            if coarse_only && matches!(m, Score::Time | Score::Dice) {
                 continue; // no fine stage; the Dice is for the fine rows
             }
             let v = m.of(r).unwrap_or(f64::NAN);
@@ -135,13 +135,13 @@ fn eval_on_three_small_phantoms_writes_results_tables_and_plots_with_finite_metr
         "{tables}"
     );
     assert!(tables.contains("| ICP | CPD_Rigid |"), "{tables}");
-    for m in Metric::ALL {
+    for m in Score::ALL {
         let png = std::fs::read(out.join(format!("box_{}.png", m.file_stem()))).unwrap();
         assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     }
     for method in ["icp", "cpd-rigid"] {
-        let with = of(&rows, method, true, Metric::Ae);
-        let without = of(&rows, method, false, Metric::Ae);
+        let with = of(&rows, method, true, Score::Ae);
+        let without = of(&rows, method, false, Score::Ae);
         println!(
             "{method}: AE with coarse {with:.1?} (median {:.1}), without {without:.1?} (median {:.1})",
             median(&with),

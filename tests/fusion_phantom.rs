@@ -5,7 +5,7 @@
 use cardiofuse::cancel::CancelFlag;
 use cardiofuse::fusion::displacement_nifti::write_displacement_nifti_gz;
 use cardiofuse::fusion::itk_tfm::{itk_affine_tfm, linear_part_cta_to_spect};
-use cardiofuse::fusion::polar_map::{polar_map, LvFrame, PolarMapOptions, Territory};
+use cardiofuse::fusion::polar_map::{polar_map, BullseyeFrame, PolarMapOptions, Territory};
 use cardiofuse::fusion::preview::{fused_preview_png, PreviewOptions};
 use cardiofuse::fusion::report::{Figure, Report, StageTiming};
 use cardiofuse::fusion::transform_record::TransformRecord;
@@ -54,7 +54,7 @@ fn phantom_fusion_writes_every_output_and_finds_the_defect_territory() {
     );
 
     let lm = &p.truth.landmarks.cta;
-    let frame = LvFrame {
+    let frame = BullseyeFrame {
         apex: Point3::from(lm.apex_mm),
         base: Point3::from(lm.base_centre_mm),
         anterior_rv_insertion: mid(&lm.anterior_groove_mm),

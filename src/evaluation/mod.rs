@@ -34,7 +34,7 @@ pub mod stats;
 pub mod tables;
 
 pub use case::{list_cases, CaseData, CohortCase};
-pub use results::{from_csv, to_csv, Metric, ResultRow};
+pub use results::{from_csv, to_csv, Score, ResultRow};
 pub use run::{evaluate_cohort, EvaluationSettings, GivenParams};
 
 use std::path::{Path, PathBuf};
@@ -152,7 +152,7 @@ pub fn write_outputs(
         )?,
     ];
     if !rows.is_empty() {
-        for metric in Metric::ALL {
+        for metric in Score::ALL {
             let png = plot::box_plot_png(rows, metric)?;
             written.push(write(&format!("box_{}.png", metric.file_stem()), &png)?);
         }

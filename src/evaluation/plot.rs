@@ -2,7 +2,7 @@
 //! stage and one without, each with its own value axis. Drawn on
 //! [`Canvas`](crate::fusion::canvas::Canvas) with a 5×7 upper-case font.
 
-use super::results::{Metric, ResultRow};
+use super::results::{Score, ResultRow};
 use super::stats::BoxStats;
 use super::tables::{display_name, methods_in, values};
 use super::EvaluationError;
@@ -281,7 +281,7 @@ fn draw_panel(
     canvas: &mut Canvas,
     rows: &[ResultRow],
     methods: &[String],
-    metric: Metric,
+    metric: Score,
     coarse: bool,
     top: i64,
 ) {
@@ -390,7 +390,7 @@ fn draw_panel(
 ///
 /// # Errors
 /// [`EvaluationError::Plot`] when `rows` holds no method or encoding fails.
-pub fn box_plot_png(rows: &[ResultRow], metric: Metric) -> Result<Vec<u8>, EvaluationError> {
+pub fn box_plot_png(rows: &[ResultRow], metric: Score) -> Result<Vec<u8>, EvaluationError> {
     let methods = methods_in(rows);
     if methods.is_empty() {
         return Err(EvaluationError::Plot("no result rows to plot".into()));
@@ -439,7 +439,7 @@ mod tests {
 
     #[test]
     fn every_character_of_the_titles_and_names_has_a_glyph() {
-        for m in Metric::ALL {
+        for m in Score::ALL {
             for ch in m.plot_title().chars().filter(|c| *c != ' ') {
                 assert!(glyph(ch).is_some(), "{ch:?} in {}", m.plot_title());
             }
@@ -468,7 +468,7 @@ mod tests {
             rows.push(row(&format!("c{i}"), "bcpd++", true, ae / 2.0));
             rows.push(row(&format!("c{i}"), "icp", false, ae * 10.0));
         }
-        let png = box_plot_png(&rows, Metric::Ae).unwrap();
+        let png = box_plot_png(&rows, Score::Ae).unwrap();
         let decoder = png::Decoder::new(std::io::Cursor::new(png));
         let reader = decoder.read_info().unwrap();
         let info = reader.info();
@@ -477,6 +477,6 @@ mod tests {
             info.height as i64,
             TITLE_BAND + 2 * (PANEL_TOP_GAP + PANEL_HEIGHT + LABEL_BAND) + 10
         );
-        assert!(box_plot_png(&[], Metric::Ae).is_err());
+        assert!(box_plot_png(&[], Score::Ae).is_err());
     }
 }

@@ -77,7 +77,7 @@ pub struct ResultRow {
 
 /// A figure reported per method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub enum Metric {
+pub enum Score {
     /// Nearest-neighbour point-cloud distance (paper formula 15).
     Mpe,
     /// The same to the surface instead of its nearest sample.
@@ -102,70 +102,70 @@ pub enum Metric {
     Time,
 }
 
-impl Metric {
+impl Score {
     /// All, in table order (the paper's four first).
-    pub const ALL: [Metric; 11] = [
-        Metric::MpeCorrespondence,
-        Metric::VoxelError,
-        Metric::SegmentAgreement,
-        Metric::TerritoryAgreement,
-        Metric::Mpe,
-        Metric::MpeSurface,
-        Metric::Ae,
-        Metric::Mge,
-        Metric::Gce,
-        Metric::Dice,
-        Metric::Time,
+    pub const ALL: [Score; 11] = [
+        Score::MpeCorrespondence,
+        Score::VoxelError,
+        Score::SegmentAgreement,
+        Score::TerritoryAgreement,
+        Score::Mpe,
+        Score::MpeSurface,
+        Score::Ae,
+        Score::Mge,
+        Score::Gce,
+        Score::Dice,
+        Score::Time,
     ];
 
     /// Row label of the Markdown tables.
     pub fn label(self) -> &'static str {
         match self {
-            Metric::Mpe => "MPE(mm)",
-            Metric::MpeSurface => "MPE to the surface(mm)",
-            Metric::Ae => "AE(°)",
-            Metric::Mge => "MGE(mm)",
-            Metric::Gce => "GCE(mm)",
-            Metric::MpeCorrespondence => "correspondence error(mm)",
-            Metric::VoxelError => "myocardium voxel error(mm)",
-            Metric::SegmentAgreement => "AHA segment agreement",
-            Metric::TerritoryAgreement => "coronary territory agreement",
-            Metric::Dice => "Dice SPECT myocardium on CTA",
-            Metric::Time => "fine registration time(s)",
+            Score::Mpe => "MPE(mm)",
+            Score::MpeSurface => "MPE to the surface(mm)",
+            Score::Ae => "AE(°)",
+            Score::Mge => "MGE(mm)",
+            Score::Gce => "GCE(mm)",
+            Score::MpeCorrespondence => "correspondence error(mm)",
+            Score::VoxelError => "myocardium voxel error(mm)",
+            Score::SegmentAgreement => "AHA segment agreement",
+            Score::TerritoryAgreement => "coronary territory agreement",
+            Score::Dice => "Dice SPECT myocardium on CTA",
+            Score::Time => "fine registration time(s)",
         }
     }
 
     /// Title of the box plot (upper-case ASCII: the plot font's characters).
     pub fn plot_title(self) -> &'static str {
         match self {
-            Metric::Mpe => "MPE (MM)",
-            Metric::MpeSurface => "MPE TO THE SURFACE (MM)",
-            Metric::Ae => "AE (DEG)",
-            Metric::Mge => "MGE (MM)",
-            Metric::Gce => "GCE (MM)",
-            Metric::MpeCorrespondence => "CORRESPONDENCE ERROR (MM)",
-            Metric::VoxelError => "MYOCARDIUM VOXEL ERROR (MM)",
-            Metric::SegmentAgreement => "AHA SEGMENT AGREEMENT",
-            Metric::TerritoryAgreement => "CORONARY TERRITORY AGREEMENT",
-            Metric::Dice => "DICE OF SPECT MYOCARDIUM ON CTA",
-            Metric::Time => "FINE REGISTRATION TIME (S)",
+            Score::Mpe => "MPE (MM)",
+            Score::MpeSurface => "MPE TO THE SURFACE (MM)",
+            Score::Ae => "AE (DEG)",
+            Score::Mge => "MGE (MM)",
+            Score::Gce => "GCE (MM)",
+            Score::MpeCorrespondence => "CORRESPONDENCE ERROR (MM)",
+            Score::VoxelError => "MYOCARDIUM VOXEL ERROR (MM)",
+            Score::SegmentAgreement => "AHA SEGMENT AGREEMENT",
+            Score::TerritoryAgreement => "CORONARY TERRITORY AGREEMENT",
+            Score::Dice => "DICE OF SPECT MYOCARDIUM ON CTA",
+            Score::Time => "FINE REGISTRATION TIME (S)",
         }
     }
 
     /// File stem of the box plot (`box_<stem>.png`).
     pub fn file_stem(self) -> &'static str {
         match self {
-            Metric::Mpe => "mpe",
-            Metric::MpeSurface => "mpe_surface",
-            Metric::Ae => "ae",
-            Metric::Mge => "mge",
-            Metric::Gce => "gce",
-            Metric::MpeCorrespondence => "mpe_correspondence",
-            Metric::VoxelError => "voxel_error",
-            Metric::SegmentAgreement => "segment_agreement",
-            Metric::TerritoryAgreement => "territory_agreement",
-            Metric::Dice => "dice",
-            Metric::Time => "time",
+            Score::Mpe => "mpe",
+            Score::MpeSurface => "mpe_surface",
+            Score::Ae => "ae",
+            Score::Mge => "mge",
+            Score::Gce => "gce",
+            Score::MpeCorrespondence => "mpe_correspondence",
+            Score::VoxelError => "voxel_error",
+            Score::SegmentAgreement => "segment_agreement",
+            Score::TerritoryAgreement => "territory_agreement",
+            Score::Dice => "dice",
+            Score::Time => "time",
         }
     }
 
@@ -173,24 +173,24 @@ impl Metric {
     pub fn higher_is_better(self) -> bool {
         matches!(
             self,
-            Metric::Dice | Metric::SegmentAgreement | Metric::TerritoryAgreement
+            Score::Dice | Score::SegmentAgreement | Score::TerritoryAgreement
         )
     }
 
     /// The figure in `row`.
     pub fn of(self, row: &ResultRow) -> Option<f64> {
         match self {
-            Metric::Mpe => row.mpe_mm,
-            Metric::MpeSurface => row.mpe_surface_mm,
-            Metric::Ae => row.ae_deg,
-            Metric::Mge => row.mge_mm,
-            Metric::Gce => row.gce_mm,
-            Metric::MpeCorrespondence => row.mpe_correspondence_mm,
-            Metric::VoxelError => row.voxel_error_mm,
-            Metric::SegmentAgreement => row.segment_agreement,
-            Metric::TerritoryAgreement => row.territory_agreement,
-            Metric::Dice => row.dice,
-            Metric::Time => row.fine_s,
+            Score::Mpe => row.mpe_mm,
+            Score::MpeSurface => row.mpe_surface_mm,
+            Score::Ae => row.ae_deg,
+            Score::Mge => row.mge_mm,
+            Score::Gce => row.gce_mm,
+            Score::MpeCorrespondence => row.mpe_correspondence_mm,
+            Score::VoxelError => row.voxel_error_mm,
+            Score::SegmentAgreement => row.segment_agreement,
+            Score::TerritoryAgreement => row.territory_agreement,
+            Score::Dice => row.dice,
+            Score::Time => row.fine_s,
         }
     }
 }
@@ -519,11 +519,11 @@ pub(crate) mod tests {
     #[test]
     fn metric_accessors_read_their_field() {
         let r = row("c", "icp", true, 12.0);
-        assert_eq!(Metric::Ae.of(&r), Some(12.0));
-        assert_eq!(Metric::Time.of(&r), Some(0.1));
-        assert!(Metric::Dice.higher_is_better() && !Metric::Mpe.higher_is_better());
+        assert_eq!(Score::Ae.of(&r), Some(12.0));
+        assert_eq!(Score::Time.of(&r), Some(0.1));
+        assert!(Score::Dice.higher_is_better() && !Score::Mpe.higher_is_better());
         let stems: std::collections::HashSet<_> =
-            Metric::ALL.iter().map(|m| m.file_stem()).collect();
-        assert_eq!(stems.len(), Metric::ALL.len());
+            Score::ALL.iter().map(|m| m.file_stem()).collect();
+        assert_eq!(stems.len(), Score::ALL.len());
     }
 }

@@ -2,7 +2,7 @@
 //! paper's Table 1 (coarse, then fine) and Table 2 (fine only): one column per
 //! method, one row per metric, the best mean of each row in bold.
 
-use super::results::{Metric, ResultRow};
+use super::results::{Score, ResultRow};
 use super::stats::MeanSd;
 use std::fmt::Write as _;
 
@@ -52,7 +52,7 @@ pub fn methods_in(rows: &[ResultRow]) -> Vec<String> {
 }
 
 /// The values of `metric` over the rows of one method and setting.
-pub fn values(rows: &[ResultRow], method: &str, coarse: bool, metric: Metric) -> Vec<f64> {
+pub fn values(rows: &[ResultRow], method: &str, coarse: bool, metric: Score) -> Vec<f64> {
     rows.iter()
         .filter(|r| r.method == method && r.coarse == coarse)
         .filter_map(|r| metric.of(r))
@@ -60,20 +60,20 @@ pub fn values(rows: &[ResultRow], method: &str, coarse: bool, metric: Metric) ->
 }
 
 /// Mean ± sd of `metric` for one method and setting.
-pub fn summary(rows: &[ResultRow], method: &str, coarse: bool, metric: Metric) -> Option<MeanSd> {
+pub fn summary(rows: &[ResultRow], method: &str, coarse: bool, metric: Score) -> Option<MeanSd> {
     MeanSd::of(&values(rows, method, coarse, metric))
 }
 
-fn digits(metric: Metric) -> usize {
+fn digits(metric: Score) -> usize {
     match metric {
-        Metric::Dice | Metric::SegmentAgreement | Metric::TerritoryAgreement => 3,
-        Metric::Time => 2,
+        Score::Dice | Score::SegmentAgreement | Score::TerritoryAgreement => 3,
+        Score::Time => 2,
         _ => 1,
     }
 }
 
 /// `mean ± sd` with the metric's digits; `—` when nothing was measured.
-fn cell(s: Option<MeanSd>, metric: Metric, bold: bool) -> String {
+fn cell(s: Option<MeanSd>, metric: Score, bold: bool) -> String {
     match s {
         None => "—".into(),
         Some(s) => {
@@ -100,7 +100,7 @@ pub fn table(rows: &[ResultRow], coarse: bool, title: &str) -> String {
         out.push_str("------|");
     }
     out.push('\n');
-    for metric in Metric::ALL {
+    for metric in Score::ALL {
         let stats: Vec<Option<MeanSd>> = methods
             .iter()
             .map(|m| summary(rows, m, coarse, metric))
@@ -115,7 +115,7 @@ pub fn table(rows: &[ResultRow], coarse: bool, title: &str) -> String {
         let _ = write!(out, "| {} |", metric.label());
         for s in &stats {
             // bold only where there is a choice to make
-            let bold = metric != Metric::Time
+            let bold = metric != Score::Time
                 && stats.iter().flatten().count() > 1
                 && matches!((s, best), (Some(s), Some(b)) if s.mean == b);
             let _ = write!(out, " {} |", cell(*s, metric, bold));
@@ -146,7 +146,7 @@ pub const WRONG_AGREEMENT: f64 = 0.9;
 /// `mean / median / p90 / max / n > 5 mm` of a millimetre figure over the
 /// rows, a failed row (figure missing) counting as infinitely wrong: in the
 /// count, the median, p90 and max (the mean is over the measured rows).
-pub fn error_cell(rows: &[&ResultRow], metric: Metric) -> String {
+pub fn error_cell(rows: &[&ResultRow], metric: Score) -> String {
     let mut v: Vec<f64> = rows
         .iter()
         .map(|r| metric.of(r).unwrap_or(f64::INFINITY))
@@ -172,7 +172,7 @@ pub fn error_cell(rows: &[&ResultRow], metric: Metric) -> String {
 
 /// `mean / min / n < 90 %` of an agreement fraction (percent), a failed row
 /// counting as 0 % in the min and the count.
-pub fn agreement_cell(rows: &[&ResultRow], metric: Metric) -> String {
+pub fn agreement_cell(rows: &[&ResultRow], metric: Score) -> String {
     let v: Vec<f64> = rows.iter().map(|r| metric.of(r).unwrap_or(0.0)).collect();
     if v.is_empty() {
         return "—".into();
@@ -222,10 +222,10 @@ pub fn headline_table(rows: &[ResultRow]) -> String {
                 out,
                 "| {setting} | {} | {} | {} | {} | {} | {} / {failed} |",
                 display_name(m),
-                error_cell(&of, Metric::MpeCorrespondence),
-                error_cell(&of, Metric::VoxelError),
-                agreement_cell(&of, Metric::SegmentAgreement),
-                agreement_cell(&of, Metric::TerritoryAgreement),
+                error_cell(&of, Score::MpeCorrespondence),
+                error_cell(&of, Score::VoxelError),
+                agreement_cell(&of, Score::SegmentAgreement),
+                agreement_cell(&of, Score::TerritoryAgreement),
                 of.len()
             );
         }
@@ -334,7 +334,7 @@ pub fn tables_markdown(rows: &[ResultRow], heading: &str) -> String {
         let _ = writeln!(
             out,
             "| {name} | {} |",
-            cell(MeanSd::of(&v), Metric::Time, false)
+            cell(MeanSd::of(&v), Score::Time, false)
         );
     }
     let failures: Vec<&ResultRow> = rows.iter().filter(|r| r.error.is_some()).collect();

@@ -25,7 +25,7 @@ const CAP_RHO: f64 = 0.25;
 
 /// The LV's orientation in CTA space (LPS mm).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct LvFrame {
+pub struct BullseyeFrame {
     /// Epicardial apex.
     pub apex: Point3<f64>,
     /// Centre of the basal (mitral) plane.
@@ -164,7 +164,7 @@ pub struct PolarMap {
     /// LAD, RCA, LCX.
     pub territories: Vec<TerritoryUptake>,
     /// The frame sampled in (CTA LPS mm).
-    pub frame: LvFrame,
+    pub frame: BullseyeFrame,
     /// How it was sampled.
     pub options: PolarMapOptions,
     /// Bullseye raster, `image_px²`, row-major top to bottom; NaN = no data or outside.
@@ -172,7 +172,7 @@ pub struct PolarMap {
     pub raster: Vec<f32>,
 }
 
-/// The orthonormal sampling frame derived from an [`LvFrame`].
+/// The orthonormal sampling frame derived from an [`BullseyeFrame`].
 struct Axes {
     apex: Point3<f64>,
     length: f64,
@@ -185,7 +185,7 @@ struct Axes {
 }
 
 impl Axes {
-    fn new(f: &LvFrame) -> Result<Self, FusionError> {
+    fn new(f: &BullseyeFrame) -> Result<Self, FusionError> {
         let axis = f.apex - f.base;
         let length = axis.norm();
         if !(length.is_finite() && length >= 10.0) {
@@ -252,7 +252,7 @@ impl Axes {
 pub fn polar_map(
     spect_on_cta: &Volume<f32>,
     fill: f32,
-    frame: &LvFrame,
+    frame: &BullseyeFrame,
     options: &PolarMapOptions,
 ) -> Result<PolarMap, FusionError> {
     if !(options.max_radius_mm > 0.0
@@ -503,14 +503,14 @@ mod tests {
         (Volume::new(g, data).unwrap(), base)
     }
 
-    fn frame(rotation: &Rotation3<f64>, inferior_sign: f64) -> LvFrame {
+    fn frame(rotation: &Rotation3<f64>, inferior_sign: f64) -> BullseyeFrame {
         // in the LV frame: anterior insertion along +x, inferior insertion 120°
         // further, turning towards +y·sign (the septum lies between them)
         let at = |deg: f64, s: f64| {
             let a = deg.to_radians();
             Point3::from(rotation * Vector3::new(25.0 * a.cos(), 25.0 * s * a.sin(), 0.0))
         };
-        LvFrame {
+        BullseyeFrame {
             apex: Point3::from(rotation * Vector3::new(0.0, 0.0, -60.0)),
             base: Point3::origin(),
             anterior_rv_insertion: at(0.0, 1.0),
@@ -585,7 +585,7 @@ mod tests {
             0.0f32,
         );
         let o = PolarMapOptions::default();
-        let short = LvFrame {
+        let short = BullseyeFrame {
             apex: Point3::new(0.0, 0.0, -5.0),
             ..f
         };
@@ -593,7 +593,7 @@ mod tests {
             polar_map(&v, 0.0, &short, &o),
             Err(FusionError::Input(_))
         ));
-        let on_axis = LvFrame {
+        let on_axis = BullseyeFrame {
             anterior_rv_insertion: Point3::new(0.0, 0.0, -20.0),
             ..f
         };
@@ -601,7 +601,7 @@ mod tests {
             polar_map(&v, 0.0, &on_axis, &o),
             Err(FusionError::Input(_))
         ));
-        let collinear = LvFrame {
+        let collinear = BullseyeFrame {
             inferior_rv_insertion: Point3::new(-25.0, 0.0, 0.0),
             ..f
         };

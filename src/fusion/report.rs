@@ -23,7 +23,7 @@ pub struct Figure {
 
 /// One quality or accuracy figure.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Metric {
+pub struct Measurement {
     /// Name (e.g. `MPE`, `residual surface distance`).
     pub name: String,
     /// Value.
@@ -68,7 +68,7 @@ pub struct Report {
     /// Pictures, in order.
     pub figures: Vec<Figure>,
     /// Metrics, in order.
-    pub metrics: Vec<Metric>,
+    pub metrics: Vec<Measurement>,
     /// Stage timings, in pipeline order.
     pub stage_timings: Vec<StageTiming>,
     /// Models and their versions.
@@ -285,7 +285,7 @@ mod tests {
                 caption: "CTA grey, SPECT hot".into(),
                 png: vec![0x89, b'P', b'N', b'G', 1, 2, 3],
             }],
-            metrics: vec![Metric {
+            metrics: vec![Measurement {
                 name: "MPE".into(),
                 value: 1.23456,
                 unit: "mm".into(),

@@ -39,7 +39,7 @@ use crate::registration::{Similarity, Transform};
 use nalgebra::{Point3, Rotation3, Unit, Vector3};
 use std::sync::Arc;
 use truth::{
-    triple, DefectRecord, HeartFrame, LandmarkSet, Landmarks, SimilarityRecord, TransformRecord,
+    triple, DefectRecord, HeartFrame, LandmarkSet, Landmarks, SimilarityRecord, TruthTransform,
 };
 
 /// CTA grid centre in CTA world (a typical table position, mm).
@@ -329,7 +329,7 @@ pub fn generate(config: &PhantomConfig) -> Result<Phantom, PhantomError> {
         seed: config.seed,
         config: config.clone(),
         conventions: truth::conventions(config.family),
-        spect_to_cta: TransformRecord {
+        spect_to_cta: TruthTransform {
             description:
                 "x_cta = similarity_spect_to_cta(q + u(q)), u = displacement_in_spect_world".into(),
             displacement_lipschitz_bound: field.lipschitz_bound(),

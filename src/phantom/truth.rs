@@ -59,7 +59,7 @@ impl SimilarityRecord {
 
 /// The SPECT→CTA truth as stored.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TransformRecord {
+pub struct TruthTransform {
     /// How to evaluate it, in words.
     pub description: String,
     /// Stage 1: `q ↦ q + u(q)`, `u` evaluated in SPECT world.
@@ -132,7 +132,7 @@ pub struct Truth {
     /// Conventions, in words (spaces, directions, label values, file names).
     pub conventions: BTreeMap<String, String>,
     /// The SPECT→CTA transform.
-    pub spect_to_cta: TransformRecord,
+    pub spect_to_cta: TruthTransform,
     /// Apex and groove landmarks.
     pub landmarks: Landmarks,
     /// Perfusion defects.

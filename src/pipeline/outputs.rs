@@ -21,7 +21,7 @@ use super::{
 };
 use crate::fusion::displacement_nifti::write_displacement_nifti_gz;
 use crate::fusion::itk_tfm::{itk_affine_tfm, linear_part_cta_to_spect};
-use crate::fusion::polar_map::{polar_map, LvFrame, PolarMap, PolarMapOptions};
+use crate::fusion::polar_map::{polar_map, BullseyeFrame, PolarMap, PolarMapOptions};
 use crate::fusion::preview::{fused_preview_png, PreviewOptions};
 use crate::fusion::report::{self, Figure, ModelVersion, Report};
 use crate::fusion::transform_record::TransformRecord;
@@ -201,9 +201,9 @@ fn write_landmarks(
     Ok(())
 }
 
-fn lv_frame(cta: &CtaLandmarks) -> LvFrame {
+fn lv_frame(cta: &CtaLandmarks) -> BullseyeFrame {
     let last = |g: &[Point3<f64>]| g.last().copied().unwrap_or(cta.long_axis.base);
-    LvFrame {
+    BullseyeFrame {
         apex: cta.long_axis.apex,
         base: cta.long_axis.base,
         anterior_rv_insertion: last(&cta.landmarks.groove_a),
@@ -478,7 +478,7 @@ pub(super) fn write(
         metrics: metrics
             .iter()
             .filter(|m| !m.name.starts_with("stage."))
-            .map(|m| report::Metric {
+            .map(|m| report::Measurement {
                 name: m.name.clone(),
                 value: m.value,
                 unit: m.unit.clone(),
