@@ -257,6 +257,35 @@ pub fn groove_centre_error(
     Ok((a - b).norm())
 }
 
+/// Dice overlap `2|A ∩ B| / (|A| + |B|)` from the counts of both sets and of
+/// their intersection; `None` when both sets are empty (nothing to compare).
+/// Every Dice in the crate (segmentation, resampled myocardium) is this one.
+pub fn dice(common: usize, size_a: usize, size_b: usize) -> Option<f64> {
+    let total = size_a + size_b;
+    (total > 0).then(|| 2.0 * common as f64 / total as f64)
+}
+
+/// The `q`-quantile (`0 ≤ q ≤ 1`) of sorted values by linear interpolation
+/// between order statistics (Hyndman & Fan type 7, numpy's default).
+/// `None` for an empty slice.
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let h = (sorted.len() - 1) as f64 * q.clamp(0.0, 1.0);
+    let lo = h.floor() as usize;
+    let hi = (lo + 1).min(sorted.len() - 1);
+    Some(sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo]))
+}
+
+/// The nearest-rank percentile of sorted values: the smallest value with at
+/// least a fraction `q` of them at or below it (`ceil(q·n)`-th, 1-based). The
+/// one rule of the crate's p95 figures. `None` for an empty slice.
+pub fn nearest_rank(sorted: &[f64], q: f64) -> Option<f64> {
+    let n = sorted.len();
+    (n > 0).then(|| sorted[((q * n as f64).ceil() as usize).clamp(1, n) - 1])
+}
+
 /// Distribution of nearest-neighbour distances (mm).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct SurfaceResidual {
@@ -284,11 +313,10 @@ pub fn surface_residual(
     let mut d = nn_distances(registered_spect, cta)?;
     d.sort_by(f64::total_cmp);
     let n = d.len() as f64;
-    let idx95 = ((0.95 * n).ceil() as usize).clamp(1, d.len()) - 1;
     Ok(SurfaceResidual {
         mean_mm: d.iter().sum::<f64>() / n,
         rms_mm: (d.iter().map(|x| x * x).sum::<f64>() / n).sqrt(),
-        p95_mm: d[idx95],
+        p95_mm: nearest_rank(&d, 0.95).unwrap_or(f64::NAN),
         max_mm: *d.last().unwrap_or(&0.0),
     })
 }
@@ -366,6 +394,29 @@ impl PaperMetrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn dice_from_counts_is_twice_the_overlap_over_both_sizes_and_none_when_both_are_empty() {
+        // A = {0, 1, 2, 3}, B = {2, 3, 4}: |A ∩ B| = 2
+        assert_eq!(dice(2, 4, 3), Some(4.0 / 7.0));
+        assert_eq!(dice(3, 3, 3), Some(1.0));
+        assert_eq!(dice(0, 0, 5), Some(0.0));
+        assert_eq!(dice(0, 0, 0), None);
+    }
+
+    #[test]
+    fn one_p95_rule_nearest_rank_counted_by_hand() {
+        let v: Vec<f64> = (1..=20).map(f64::from).collect();
+        // ceil(0.95 · 20) = 19th value
+        assert_eq!(nearest_rank(&v, 0.95), Some(19.0));
+        // ceil(12.35) = 13th of 13; the segmentation evaluation's former
+        // rounded-index rule took the 12th here (round(12 · 0.95) = 11, 0-based)
+        let v: Vec<f64> = (1..=13).map(f64::from).collect();
+        assert_eq!(nearest_rank(&v, 0.95), Some(13.0));
+        assert_eq!(nearest_rank(&[7.0], 0.95), Some(7.0));
+        assert_eq!(nearest_rank(&[], 0.95), None);
+        assert_eq!(nearest_rank(&v, 0.0), Some(1.0));
+    }
 
     #[test]
     fn mpe_of_a_cloud_shifted_off_a_plane_is_the_shift() {

@@ -39,7 +39,7 @@ pub fn dice_of_sorted(a: &[usize], b: &[usize]) -> Option<f64> {
             }
         }
     }
-    Some(2.0 * common as f64 / (a.len() + b.len()) as f64)
+    crate::metrics::dice(common, a.len(), b.len())
 }
 
 /// Dice of two equally long boolean masks; `None` when both are empty or the
@@ -48,12 +48,13 @@ pub fn dice_of_masks(a: &[bool], b: &[bool]) -> Option<f64> {
     if a.len() != b.len() {
         return None;
     }
-    let (mut common, mut total) = (0usize, 0usize);
+    let (mut common, mut size_a, mut size_b) = (0usize, 0usize, 0usize);
     for (&x, &y) in a.iter().zip(b) {
         common += usize::from(x && y);
-        total += usize::from(x) + usize::from(y);
+        size_a += usize::from(x);
+        size_b += usize::from(y);
     }
-    (total > 0).then(|| 2.0 * common as f64 / total as f64)
+    crate::metrics::dice(common, size_a, size_b)
 }
 
 /// The sub-grid of `grid` spanning index box `lo..=hi` (same spacing and directions).

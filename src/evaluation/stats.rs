@@ -33,18 +33,7 @@ impl MeanSd {
     }
 }
 
-/// The `q`-quantile (`0 ≤ q ≤ 1`) of sorted values by linear interpolation
-/// between order statistics (Hyndman & Fan type 7, numpy's default).
-/// `None` for an empty slice.
-pub fn quantile_sorted(sorted: &[f64], q: f64) -> Option<f64> {
-    if sorted.is_empty() {
-        return None;
-    }
-    let h = (sorted.len() - 1) as f64 * q.clamp(0.0, 1.0);
-    let lo = h.floor() as usize;
-    let hi = (lo + 1).min(sorted.len() - 1);
-    Some(sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo]))
-}
+pub use crate::metrics::quantile_sorted;
 
 /// Tukey box-plot figures: quartiles (type 7), whiskers at the most extreme
 /// values within 1.5 IQR of the box, and the values beyond them.

@@ -186,7 +186,7 @@ pub fn myocardium_agreement(
     let mut d: Vec<f64> = per_voxel.iter().filter_map(|v| v.0).collect();
     d.sort_by(f64::total_cmp);
     let n = myocardium.len() as f64;
-    let quantile = |q: f64| crate::evaluation::stats::quantile_sorted(&d, q).unwrap_or(f64::NAN);
+    let quantile = |q: f64| super::quantile_sorted(&d, q).unwrap_or(f64::NAN);
     Ok(MyocardiumAgreement {
         voxels: myocardium.len(),
         not_invertible: per_voxel.len() - d.len(),

@@ -16,7 +16,7 @@ pub fn dice(predicted: &[u8], truth: &[u8], label: u8) -> Option<f64> {
         a += usize::from(p);
         b += usize::from(t);
     }
-    (a + b > 0).then(|| 2.0 * both as f64 / (a + b) as f64)
+    crate::metrics::dice(both, a, b)
 }
 
 /// Mean and 95th-percentile distance (mm) from each point of `from` to its nearest
@@ -46,7 +46,8 @@ pub fn surface_distance(from: &[Point3<f64>], to: &[Point3<f64>]) -> Option<Surf
         .collect();
     let mean_mm = d.iter().sum::<f64>() / d.len() as f64;
     d.sort_by(f64::total_cmp);
-    let p95_mm = d[((d.len() - 1) as f64 * 0.95).round() as usize];
+    // the crate's one p95 rule (nearest rank), as the job's surface residual
+    let p95_mm = crate::metrics::nearest_rank(&d, 0.95)?;
     Some(SurfaceDistance { mean_mm, p95_mm })
 }
 
