@@ -129,7 +129,14 @@ pub fn run(args: LandmarksArgs) -> anyhow::Result<()> {
         None => println!("{json}"),
     }
     if let Some(path) = &args.debug_png {
-        let png = crate::landmarks::debug_png(&cta_lv, &cta_rv, &spect_lv, &cta, &spect, Some(&coarse));
+        let png = crate::landmarks::debug_png(
+            &cta_lv,
+            &cta_rv,
+            &spect_lv,
+            &cta,
+            &spect,
+            Some(&|p: &Point3<f64>| coarse.spect_to_cta.apply(p)),
+        );
         std::fs::write(path, png).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())

@@ -13,7 +13,6 @@
 
 use super::cta::CtaLandmarks;
 use super::spect::SpectLandmarks;
-use crate::registration::coarse::CoarseRegistration;
 use nalgebra::{Point2, Point3, Vector3};
 
 const PANEL: usize = 400;
@@ -167,8 +166,10 @@ fn with_apex(apex: &Point3<f64>, groove: &[Point3<f64>]) -> Vec<Point3<f64>> {
         .collect()
 }
 
-/// Renders the debug picture as PNG bytes (see the module docs). `coarse`
-/// adds the fourth panel; without it the panel stays empty.
+/// Renders the debug picture as PNG bytes (see the module docs).
+/// `spect_to_cta`, the coarse map (a closure, so the landmark stage does not
+/// depend on the registration that consumes it), adds the fourth panel;
+/// without it the panel stays empty.
 ///
 /// # Panics
 /// Never in practice: the image size is fixed and encoding into memory
@@ -179,7 +180,7 @@ pub fn debug_png(
     spect_lv: &[Point3<f64>],
     cta: &CtaLandmarks,
     spect: &SpectLandmarks,
-    coarse: Option<&CoarseRegistration>,
+    spect_to_cta: Option<&dyn Fn(&Point3<f64>) -> Point3<f64>>,
 ) -> Vec<u8> {
     let mut canvas = Canvas::new();
     let geo = &cta.grooves;
@@ -255,14 +256,9 @@ pub fn debug_png(
     p3.frame(&mut canvas);
 
     // 4. after coarse registration, panel 1's frame
-    if let Some(reg) = coarse {
-        let moved: Vec<Point3<f64>> = spect_lv.iter().map(|p| reg.spect_to_cta.apply(p)).collect();
-        let moved_lm: Vec<Point3<f64>> = spect
-            .landmarks
-            .ordered()
-            .iter()
-            .map(|p| reg.spect_to_cta.apply(p))
-            .collect();
+    if let Some(map) = spect_to_cta {
+        let moved: Vec<Point3<f64>> = spect_lv.iter().map(map).collect();
+        let moved_lm: Vec<Point3<f64>> = spect.landmarks.ordered().iter().map(map).collect();
         let p4 = Panel::new(geo.line_origin, u, -l, (PANEL, PANEL), &[cta_lv, &moved]);
         p4.points(&mut canvas, cta_lv, LV, 0);
         p4.points(&mut canvas, &moved, SPECT, 0);

@@ -25,6 +25,7 @@ pub(crate) mod shapes;
 pub mod spect;
 pub mod surface;
 pub mod truth;
+mod truth_grid;
 
 pub use anatomy::{Anatomy, Tissue};
 pub use config::{ConfigError, Family, GridSpec, PhantomConfig, Preset};

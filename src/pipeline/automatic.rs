@@ -372,10 +372,8 @@ pub fn truth_myocardium_metrics(
     cta: &crate::imaging::Geometry,
     spect_to_cta: &Transform,
 ) -> Result<crate::metrics::MyocardiumAgreement, PipelineError> {
-    let frame = crate::evaluation::case::truth_aha_frame(truth, "job").map_err(|e| {
-        PipelineError::Metrics(crate::metrics::MetricsError::Degenerate(e.to_string()))
-    })?;
-    let voxels = crate::evaluation::case::truth_myocardium(truth, cta);
+    let frame = truth.aha_frame().map_err(PipelineError::Metrics)?;
+    let voxels = truth.myocardium_voxels(cta);
     let true_map = truth.spect_to_cta();
     crate::metrics::myocardium_agreement(
         &frame,

@@ -190,7 +190,7 @@ fn write_landmarks(
         &segmented.spect.lv_surface,
         &stage.cta,
         &stage.spect,
-        Some(&stage.coarse),
+        Some(&|p: &Point3<f64>| stage.coarse.spect_to_cta.apply(p)),
     );
     out.bytes(artifact::LANDMARKS_PNG, "image/png", &png)?;
     figures.push(Figure {

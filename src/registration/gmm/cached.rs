@@ -249,7 +249,7 @@ wide_vector_dispatch!(
 /// rebuilt from a tree otherwise.
 #[derive(Debug, Clone, Default)]
 pub struct PairCache {
-    lists: CandidateLists,
+    pub(super) lists: CandidateLists,
     epsilon: f64,
     /// How many times the lists were built from a tree.
     pub rebuilds: usize,
@@ -315,7 +315,7 @@ pub(crate) struct CandidateLists {
     starts: Vec<usize>,
     /// How much of each slot is live (narrowing shortens lists in place).
     lens: Vec<u32>,
-    neighbours: Vec<u32>,
+    pub(super) neighbours: Vec<u32>,
 }
 
 impl CandidateLists {

@@ -1,5 +1,6 @@
 //! Tests of the E-steps against the dense textbook computation.
 
+use super::exp::exp_nonpositive_kernel;
 use super::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
