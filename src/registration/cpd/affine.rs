@@ -1,10 +1,7 @@
 //! CPD affine registration (Myronenko & Song 2010, Fig. 3): M-step =
 //! weighted affine least squares on the soft correspondences.
 
-use super::{register_em, EmSettings};
-use crate::cancel::CancelFlag;
-use crate::registration::{Registrar, Registration, RegistrationError};
-use nalgebra::Point3;
+use super::cpd_registrar;
 use serde::{Deserialize, Serialize};
 
 /// CPD affine with its parameters.
@@ -50,52 +47,16 @@ impl Default for CpdAffine {
     }
 }
 
-impl CpdAffine {
-    fn settings(&self) -> EmSettings {
-        EmSettings {
-            w: self.w,
-            max_iterations: self.max_iterations,
-            tolerance: self.tolerance,
-            sigma2: self.sigma2,
-            kdtree_sigma_fraction: self.kdtree_sigma_fraction,
-            kdtree_epsilon: self.kdtree_epsilon,
-            cluster_cell_fraction: self.cluster_cell_fraction,
-        }
-    }
-}
-
-impl Registrar for CpdAffine {
-    fn name(&self) -> &'static str {
-        "cpd-affine"
-    }
-
-    fn check_params(&self) -> Result<(), RegistrationError> {
-        self.settings().check()
-    }
-
-    fn register(
-        &self,
-        source: &[Point3<f64>],
-        target: &[Point3<f64>],
-        cancel: &CancelFlag,
-    ) -> Result<Registration, RegistrationError> {
-        register_em(
-            self.name(),
-            &self.settings(),
-            source,
-            target,
-            cancel,
-            4,
-            |m| m.fit_affine(),
-        )
-    }
-}
+cpd_registrar!(CpdAffine, "cpd-affine", 4, |_params, m| m.fit_affine());
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cancel::CancelFlag;
     use crate::pointcloud::synthetic::noisy_with_outliers;
     use crate::registration::testing::ellipsoid_shell;
+    use crate::registration::{Registrar, Registration, RegistrationError};
+    use nalgebra::Point3;
     use nalgebra::{Matrix3, Vector3};
 
     fn truth(p: &Point3<f64>) -> Point3<f64> {

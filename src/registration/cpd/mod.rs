@@ -19,8 +19,8 @@ pub mod rigid;
 pub use affine::CpdAffine;
 pub use rigid::CpdRigid;
 
-use super::gmm::{EStepMode, GaussianMixture, PairCache, Tiles};
 use super::checks::{invalid, rms_residual, validate_inputs};
+use super::gmm::{EStepMode, GaussianMixture, PairCache, Tiles};
 use super::normalise::{Normalisation, Spread};
 use super::procrustes::WeightedMoments;
 use super::{affine_matrix, Diagnostics, Registration, RegistrationError, Transform};
@@ -40,6 +40,60 @@ pub(crate) struct EmSettings {
     pub kdtree_epsilon: f64,
     pub cluster_cell_fraction: f64,
 }
+
+/// The [`Registrar`](crate::registration::Registrar) of a CPD variant, and
+/// its `settings()`: the variant's parameter struct carries the
+/// [`EmSettings`] fields under the same names, the variant needs `needed`
+/// points in each cloud, and `|params, moments| m_step` is its M-step (the
+/// new normalised map from the soft correspondences). One definition, so the
+/// variants differ only in what differs: the M-step and their extra fields.
+macro_rules! cpd_registrar {
+    ($params:ty, $name:literal, $needed:expr, |$this:ident, $m:ident| $m_step:expr) => {
+        impl $params {
+            fn settings(&self) -> $crate::registration::cpd::EmSettings {
+                $crate::registration::cpd::EmSettings {
+                    w: self.w,
+                    max_iterations: self.max_iterations,
+                    tolerance: self.tolerance,
+                    sigma2: self.sigma2,
+                    kdtree_sigma_fraction: self.kdtree_sigma_fraction,
+                    kdtree_epsilon: self.kdtree_epsilon,
+                    cluster_cell_fraction: self.cluster_cell_fraction,
+                }
+            }
+        }
+
+        impl $crate::registration::Registrar for $params {
+            fn name(&self) -> &'static str {
+                $name
+            }
+
+            fn check_params(&self) -> Result<(), $crate::registration::RegistrationError> {
+                self.settings().check()
+            }
+
+            fn register(
+                &self,
+                source: &[nalgebra::Point3<f64>],
+                target: &[nalgebra::Point3<f64>],
+                cancel: &$crate::cancel::CancelFlag,
+            ) -> Result<$crate::registration::Registration, $crate::registration::RegistrationError>
+            {
+                let $this = self;
+                $crate::registration::cpd::register_em(
+                    $name,
+                    &self.settings(),
+                    source,
+                    target,
+                    cancel,
+                    $needed,
+                    |$m| $m_step,
+                )
+            }
+        }
+    };
+}
+pub(crate) use cpd_registrar;
 
 /// Clustering is used only while it cuts the E-step's pairs by at least this
 /// factor; below it the bookkeeping is not worth the approximation.
@@ -93,9 +147,8 @@ impl Frames {
         let Some(cs) = centroid(source).filter(|_| !target.is_empty()) else {
             return Err(RegistrationError::Degenerate("empty cloud".into()));
         };
-        let target = Normalisation::of(target, Spread::PointRms).ok_or_else(|| {
-            RegistrationError::Degenerate("all target points coincide".into())
-        })?;
+        let target = Normalisation::of(target, Spread::PointRms)
+            .ok_or_else(|| RegistrationError::Degenerate("all target points coincide".into()))?;
         Ok(Frames {
             source: target.centred_at(cs.coords),
             target,

@@ -1,10 +1,7 @@
 //! CPD rigid registration, with optional isotropic scale (Myronenko & Song
 //! 2010, Fig. 2): M-step = weighted Umeyama on the soft correspondences.
 
-use super::{register_em, EmSettings};
-use crate::cancel::CancelFlag;
-use crate::registration::{Registrar, Registration, RegistrationError};
-use nalgebra::Point3;
+use super::cpd_registrar;
 use serde::{Deserialize, Serialize};
 
 /// CPD rigid with its parameters.
@@ -55,60 +52,22 @@ impl Default for CpdRigid {
     }
 }
 
-impl CpdRigid {
-    fn settings(&self) -> EmSettings {
-        EmSettings {
-            w: self.w,
-            max_iterations: self.max_iterations,
-            tolerance: self.tolerance,
-            sigma2: self.sigma2,
-            kdtree_sigma_fraction: self.kdtree_sigma_fraction,
-            kdtree_epsilon: self.kdtree_epsilon,
-            cluster_cell_fraction: self.cluster_cell_fraction,
-        }
-    }
-}
-
-impl Registrar for CpdRigid {
-    fn name(&self) -> &'static str {
-        "cpd-rigid"
-    }
-
-    fn check_params(&self) -> Result<(), RegistrationError> {
-        self.settings().check()
-    }
-
-    fn register(
-        &self,
-        source: &[Point3<f64>],
-        target: &[Point3<f64>],
-        cancel: &CancelFlag,
-    ) -> Result<Registration, RegistrationError> {
-        let with_scale = self.with_scale;
-        register_em(
-            self.name(),
-            &self.settings(),
-            source,
-            target,
-            cancel,
-            3,
-            |m| {
-                let s = if with_scale {
-                    m.fit_similarity()?
-                } else {
-                    m.fit_rigid()?
-                };
-                Ok((s.rotation * s.scale, s.translation))
-            },
-        )
-    }
-}
+cpd_registrar!(CpdRigid, "cpd-rigid", 3, |params, m| {
+    let s = if params.with_scale {
+        m.fit_similarity()?
+    } else {
+        m.fit_rigid()?
+    };
+    Ok((s.rotation * s.scale, s.translation))
+});
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cancel::CancelFlag;
     use crate::registration::testing::{ellipsoid_shell, max_error, noisy_with_outliers};
     use crate::registration::Similarity;
+    use crate::registration::{Registrar, RegistrationError};
     use nalgebra::Vector3;
 
     fn truth() -> Similarity {
