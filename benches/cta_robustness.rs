@@ -16,10 +16,10 @@
 //! "covered" is the localisation check: the share of truth LV voxels inside the
 //! fine pass's window and slice range (1.000 = the localiser put the whole LV in).
 
-use cardiofuse::imaging::{write_nifti_gz, Geometry, Volume};
-use cardiofuse::phantom::{self, cohort_case_seed, Anatomy, PhantomConfig, Preset};
 use cardiofuse::evaluation::segmentation::dataset::{cohort_cases, LabelledCase};
 use cardiofuse::evaluation::segmentation::evaluate::{dice, surface_distance};
+use cardiofuse::imaging::{write_nifti_gz, Geometry, Volume};
+use cardiofuse::phantom::{self, cohort_case_seed, Anatomy, PhantomConfig, Preset};
 use cardiofuse::segmentation::slices::{AxialSlicing, SliceFrame};
 use cardiofuse::segmentation::surface::surface_points;
 use cardiofuse::segmentation::{

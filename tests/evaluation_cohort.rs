@@ -16,7 +16,7 @@
 
 mod segmentation_support;
 
-use cardiofuse::evaluation::{from_csv, Score, ResultRow};
+use cardiofuse::evaluation::{from_csv, ResultRow, Score};
 use segmentation_support::{model_dir, ort_library};
 use std::process::Command;
 

@@ -1,7 +1,7 @@
 //! `cardiofuse landmarks` on phantom point files: JSON report and debug PNG.
 
-use cardiofuse::imaging::write_nifti_gz;
 use cardiofuse::cli::landmarks::{run, LandmarksArgs};
+use cardiofuse::imaging::write_nifti_gz;
 use cardiofuse::phantom::{generate, GridSpec, PhantomConfig, Preset, SurfacePart};
 use cardiofuse::pointcloud::write_points;
 use nalgebra::Matrix4;

@@ -25,7 +25,15 @@ const CORE_LAYERS: &[(&str, u32)] = &[
 ];
 
 /// The edge: the service and the command line; the core imports none of them.
-const EDGE: &[&str] = &["service", "jobs", "store", "config", "telemetry", "cli", "auth"];
+const EDGE: &[&str] = &[
+    "service",
+    "jobs",
+    "store",
+    "config",
+    "telemetry",
+    "cli",
+    "auth",
+];
 
 /// Crates the core must not use (the service's runtime, web and database
 /// stack, the command-line parser).
@@ -112,7 +120,13 @@ fn uses_crate(code: &str, krate: &str) -> bool {
 /// The top-level module a file of `src/` belongs to.
 fn module_of(src: &Path, path: &Path) -> String {
     let rel = path.strip_prefix(src).unwrap();
-    let first = rel.components().next().unwrap().as_os_str().to_str().unwrap();
+    let first = rel
+        .components()
+        .next()
+        .unwrap()
+        .as_os_str()
+        .to_str()
+        .unwrap();
     first.trim_end_matches(".rs").to_string()
 }
 
@@ -186,7 +200,10 @@ fn the_checks_see_imports_where_they_are() {
     let code = "use crate::phantom::Truth;\nfn f() { tokio::spawn(x); my_tokio::x(); }\n";
     assert_eq!(crate_paths(code), vec!["phantom".to_string()]);
     assert!(uses_crate(code, "tokio"));
-    assert!(!uses_crate("fn f() { my_tokio::x(); a::tokio::y(); }", "tokio"));
+    assert!(!uses_crate(
+        "fn f() { my_tokio::x(); a::tokio::y(); }",
+        "tokio"
+    ));
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
     let modules: Vec<String> = core_files().into_iter().map(|(m, _, _)| m).collect();
     for (name, _) in CORE_LAYERS {

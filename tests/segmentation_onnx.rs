@@ -4,11 +4,11 @@
 
 mod segmentation_support;
 
+use cardiofuse::evaluation::segmentation::dataset::LabelledCase;
+use cardiofuse::evaluation::segmentation::evaluate::dice;
 use cardiofuse::imaging::{Geometry, Volume};
 use cardiofuse::phantom::{self, cohort_case_seed, Family, PhantomConfig, Preset};
 use cardiofuse::segmentation::card::{sha256_hex, CardError};
-use cardiofuse::evaluation::segmentation::dataset::LabelledCase;
-use cardiofuse::evaluation::segmentation::evaluate::dice;
 use cardiofuse::segmentation::{
     segment_cta, segment_spect, ModelPool, Models, ModelsConfig, OrtRuntime, RuntimeError,
     SegmentOptions, SegmentationError, CTA_LV_LABEL, CTA_RV_LABEL, SPECT_LV_LABEL,

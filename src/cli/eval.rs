@@ -2,6 +2,8 @@
 //! runs the cohort evaluation; `eval segmentation …` measures the U-Nets;
 //! `eval tables --results FILE` redraws the tables and plots from a CSV.
 
+use super::json_argument;
+use super::segmentation::EvalSegmentationArgs;
 use crate::evaluation::case::{list_cases, CohortCase};
 use crate::evaluation::leakage::{
     check_cohort, default_registry_path, read_case_patient, CasePatient, CohortRegistry, Patient,
@@ -9,16 +11,14 @@ use crate::evaluation::leakage::{
 };
 use crate::evaluation::results::{from_csv, ResultRow};
 use crate::evaluation::run::{evaluate_cohort, CaseOutcome, EvaluationSettings, GivenParams};
+use crate::evaluation::segmentation::cohort::CaseSource;
 use crate::evaluation::tables::display_name;
 use crate::evaluation::write_outputs;
 use crate::phantom::cohort_case_seed;
 use crate::phantom::output::files;
 use crate::pipeline::LandmarkStageParams;
-use super::json_argument;
 use crate::registration::Method;
 use crate::segmentation::card::ModelCard;
-use super::segmentation::EvalSegmentationArgs;
-use crate::evaluation::segmentation::cohort::CaseSource;
 use crate::segmentation::{ModelPool, ModelsConfig, OrtRuntime};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};

@@ -32,4 +32,3 @@ pub fn json_argument(text: &str, flag: &str) -> anyhow::Result<Value> {
     };
     serde_json::from_str(&body).with_context(|| format!("{flag} is not valid JSON"))
 }
-

@@ -2,9 +2,9 @@
 //! writes the result as JSON, optionally mapping extra point files through it.
 
 use super::json_argument;
-use crate::registration::{Method, Registration, Stage, Transform};
 use crate::cancel::CancelFlag;
 use crate::pointcloud::{read_points, write_points};
+use crate::registration::{Method, Registration, Stage, Transform};
 use anyhow::{bail, Context};
 use nalgebra::{Matrix3, Matrix4};
 use serde_json::{json, Value};

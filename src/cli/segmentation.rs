@@ -3,11 +3,11 @@
 //! dataset` (network-ready training samples). `training/make_models.py` calls
 //! both; their flags are part of that script's contract.
 
+use super::phantom::FamilyArg;
 use crate::evaluation::segmentation::cohort::{evaluate_cohort, export_training_data, CaseSource};
 use crate::evaluation::segmentation::dataset::{check_training_spec, TrainingSpec};
-use crate::segmentation::{Models, ModelsConfig, OrtRuntime, SegmentOptions};
-use super::phantom::FamilyArg;
 use crate::phantom::Preset;
+use crate::segmentation::{Models, ModelsConfig, OrtRuntime, SegmentOptions};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use std::path::PathBuf;

@@ -34,7 +34,7 @@ pub mod stats;
 pub mod tables;
 
 pub use case::{list_cases, CaseData, CohortCase};
-pub use results::{from_csv, to_csv, Score, ResultRow};
+pub use results::{from_csv, to_csv, ResultRow, Score};
 pub use run::{evaluate_cohort, EvaluationSettings, GivenParams};
 
 use std::path::{Path, PathBuf};

@@ -2,7 +2,7 @@
 //! stage and one without, each with its own value axis. Drawn on
 //! [`Canvas`](crate::fusion::canvas::Canvas) with a 5×7 upper-case font.
 
-use super::results::{Score, ResultRow};
+use super::results::{ResultRow, Score};
 use super::stats::BoxStats;
 use super::tables::{display_name, methods_in, values};
 use super::EvaluationError;

@@ -2,7 +2,7 @@
 //! paper's Table 1 (coarse, then fine) and Table 2 (fine only): one column per
 //! method, one row per metric, the best mean of each row in bold.
 
-use super::results::{Score, ResultRow};
+use super::results::{ResultRow, Score};
 use super::stats::MeanSd;
 use std::fmt::Write as _;
 

@@ -166,6 +166,9 @@ fn with_apex(apex: &Point3<f64>, groove: &[Point3<f64>]) -> Vec<Point3<f64>> {
         .collect()
 }
 
+/// A map of world points (for [`debug_png`]: the coarse SPECT → CTA similarity).
+pub type PointMap<'a> = dyn Fn(&Point3<f64>) -> Point3<f64> + 'a;
+
 /// Renders the debug picture as PNG bytes (see the module docs).
 /// `spect_to_cta`, the coarse map (a closure, so the landmark stage does not
 /// depend on the registration that consumes it), adds the fourth panel;
@@ -180,7 +183,7 @@ pub fn debug_png(
     spect_lv: &[Point3<f64>],
     cta: &CtaLandmarks,
     spect: &SpectLandmarks,
-    spect_to_cta: Option<&dyn Fn(&Point3<f64>) -> Point3<f64>>,
+    spect_to_cta: Option<&PointMap<'_>>,
 ) -> Vec<u8> {
     let mut canvas = Canvas::new();
     let geo = &cta.grooves;

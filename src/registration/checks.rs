@@ -34,4 +34,3 @@ pub(crate) fn validate_inputs(
     pointcloud::validate(target, "target", needed)?;
     Ok(())
 }
-

@@ -27,8 +27,8 @@
 
 use crate::cancel::CancelFlag;
 use crate::pointcloud::KdTree;
-use crate::registration::gmm::{EStepMode, GaussianMixture};
 use crate::registration::checks::{invalid, rms_residual, validate_inputs};
+use crate::registration::gmm::{EStepMode, GaussianMixture};
 use crate::registration::{
     Diagnostics, DisplacementField, Registrar, Registration, RegistrationError, Transform,
 };

@@ -7,8 +7,8 @@
 
 use super::artifacts::ArtifactRecord;
 use super::studies::Modality;
-use super::{from_json, Store, StoreError};
 use super::JobState;
+use super::{from_json, Store, StoreError};
 use sqlx::{Sqlite, Transaction};
 use uuid::Uuid;
 

@@ -1,19 +1,19 @@
 //! Whole-cohort tools: export training samples, and evaluate the models against
 //! the phantom's truth (Dice per class, epicardial surface distance, timings).
 
-use crate::segmentation::cta::{segment_cta, CTA_LV_LABEL, CTA_RV_LABEL};
 use super::dataset::{
     cohort_cases, cta_samples, spect_samples, write_samples, DatasetError, LabelledCase, LvTruth,
     Samples, TrainingSpec,
 };
 use super::evaluate::{dice, surface_distance, SurfaceDistance};
+use crate::phantom::{Family, Preset};
+use crate::segmentation::cta::{segment_cta, CTA_LV_LABEL, CTA_RV_LABEL};
 use crate::segmentation::polar::{epicardial_boundary, sample_polar_stack, PolarGrid};
 use crate::segmentation::runtime::{ModelVersion, Models};
 use crate::segmentation::spect::spect_polar_grid;
 use crate::segmentation::spect::{segment_spect, SPECT_LV_LABEL};
 use crate::segmentation::surface::surface_points;
 use crate::segmentation::SegmentOptions;
-use crate::phantom::{Family, Preset};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};

@@ -5,16 +5,16 @@
 //! exactly what they will see. Targets are the phantom's truth labels carried onto
 //! the same network grids.
 
+use crate::imaging::{read_nifti, ImagingError, LoadOptions, Volume};
+use crate::phantom::{
+    cohort_case_seed, generate, Family, PhantomConfig, PhantomError, Preset, Truth,
+};
 use crate::segmentation::card::InputSpec;
 use crate::segmentation::cta::{cta_network_input, CTA_CLASSES, CTA_LV_LABEL};
 use crate::segmentation::polar::sample_polar_stack;
 use crate::segmentation::slices::{AxialSlicing, SliceFrame};
 use crate::segmentation::spect::{spect_network_input, SPECT_CLASSES, SPECT_LV_LABEL};
 use crate::segmentation::SegmentationError;
-use crate::imaging::{read_nifti, ImagingError, LoadOptions, Volume};
-use crate::phantom::{
-    cohort_case_seed, generate, Family, PhantomConfig, PhantomError, Preset, Truth,
-};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use std::io::Write;

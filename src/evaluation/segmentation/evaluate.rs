@@ -1,7 +1,7 @@
 //! Segmentation quality against ground truth: Dice per label and surface distance.
 
-use crate::segmentation::surface::surface_points;
 use crate::imaging::Volume;
+use crate::segmentation::surface::surface_points;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};

@@ -6,8 +6,8 @@
 //! live in the normalised source frame the method worked in; the field maps
 //! mm in, mm out.
 
-use crate::registration::normalise::Normalisation;
 use crate::registration::gmm::exp_nonpositive;
+use crate::registration::normalise::Normalisation;
 use crate::registration::DisplacementField;
 use nalgebra::{Point3, Vector3};
 use serde_json::json;

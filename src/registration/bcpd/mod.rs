@@ -33,11 +33,11 @@ pub use kernel_field::{Kernel, KernelExpansionField};
 use crate::cancel::CancelFlag;
 use crate::pointcloud::KdTree;
 use crate::registration::checks::{rms_residual, validate_inputs};
+use crate::registration::normalise::{Normalisation, Spread};
 use crate::registration::transform::affine_matrix;
 use crate::registration::{Diagnostics, Registrar, Registration, RegistrationError, Transform};
 use estep::{match_points, LocalPairs, NystromBuffers, Products};
 use nalgebra::{Matrix3, Point3, Vector3};
-use crate::registration::normalise::{Normalisation, Spread};
 use prior::Prior;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -457,11 +457,11 @@ impl Bcpd {
         validate_inputs(source, target, MIN_POINTS)?;
         let degenerate =
             |c: &str| RegistrationError::Degenerate(format!("the {c} cloud has no spatial spread"));
-        let frame_x = Normalisation::of(target, Spread::CoordinateRms).ok_or_else(|| degenerate("target"))?;
+        let frame_x =
+            Normalisation::of(target, Spread::CoordinateRms).ok_or_else(|| degenerate("target"))?;
         let frame_y = match p.normalization {
-            BcpdNormalization::Separate => {
-                Normalisation::of(source, Spread::CoordinateRms).ok_or_else(|| degenerate("source"))?
-            }
+            BcpdNormalization::Separate => Normalisation::of(source, Spread::CoordinateRms)
+                .ok_or_else(|| degenerate("source"))?,
             BcpdNormalization::Target => frame_x,
         };
         let pick = |cloud: &[Point3<f64>], salt: u64| {

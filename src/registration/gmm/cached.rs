@@ -612,4 +612,3 @@ wide_vector_dispatch!(
         found.truncate(before + kept);
     }
 );
-

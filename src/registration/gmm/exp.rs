@@ -77,4 +77,3 @@ fn exp_nonpositive_taylor<const DEGREE: usize, const FUSED: bool>(x: f64) -> f64
         value
     }
 }
-

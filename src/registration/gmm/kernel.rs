@@ -66,4 +66,3 @@ pub(crate) fn kernel_rows_portable(
         }
     }
 }
-

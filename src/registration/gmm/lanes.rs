@@ -103,4 +103,3 @@ macro_rules! wide_vector_dispatch {
     };
 }
 pub(crate) use wide_vector_dispatch;
-

@@ -42,16 +42,16 @@ mod tests;
 mod tiled;
 mod truncated;
 
-pub use cached::PairCache;
 pub(crate) use cached::CandidateLists;
+pub use cached::PairCache;
 pub use exp::exp_nonpositive;
 pub(crate) use exp::exp_nonpositive_fused;
-pub(crate) use kernel::{gaussian_kernel_matrix, gaussian_kernel_matrix_into, kernel_rows_portable};
+pub(crate) use kernel::{
+    gaussian_kernel_matrix, gaussian_kernel_matrix_into, kernel_rows_portable,
+};
 pub(crate) use lanes::{lane_dot, lane_max, lane_sum, wide_vector_dispatch};
 pub use tiled::Tiles;
 use truncated::check_epsilon;
-
-
 
 /// A mixture of isotropic Gaussians with a shared variance plus an outlier term.
 #[derive(Debug, Clone, Copy)]
@@ -358,4 +358,3 @@ impl Partial {
         }
     }
 }
-

@@ -31,8 +31,7 @@ fn dense(targets: &[Point3<f64>], g: &GaussianMixture) -> Responsibilities {
             .iter()
             .enumerate()
             .map(|(j, y)| {
-                g.weights.map_or(1.0, |w| w[j])
-                    * (-(x - y).norm_squared() / (2.0 * g.sigma2)).exp()
+                g.weights.map_or(1.0, |w| w[j]) * (-(x - y).norm_squared() / (2.0 * g.sigma2)).exp()
             })
             .collect();
         let den: f64 = k.iter().sum::<f64>() + g.outlier;

@@ -91,4 +91,3 @@ pub(super) fn check_epsilon(epsilon: f64) -> Result<(), RegistrationError> {
         })
     }
 }
-
