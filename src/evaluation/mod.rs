@@ -7,8 +7,9 @@
 //! - [`run`]: the pipeline per case and the parallel loop over cases.
 //! - [`dice`]: the SPECT myocardium pulled onto the CTA grid, and Dice.
 //! - [`results`]: one row per case × method × setting; `results.csv`.
+//! - [`segmentation`]: the U-Nets' training export and evaluation.
 //! - [`stats`], [`tables`], [`plot`]: mean ± sd, `tables.md`, box plots.
-//! - [`cli`]: `cardiofuse eval`.
+//! - `cardiofuse eval` is [`crate::cli::eval`].
 //!
 //! The figures, per row (all in CTA world, mm and degrees):
 //!
@@ -23,17 +24,17 @@
 //! - **time**: wall time of the fine registration alone.
 
 pub mod case;
-pub mod cli;
 pub mod dice;
 pub mod leakage;
 pub mod plot;
 pub mod results;
 pub mod run;
+pub mod segmentation;
 pub mod stats;
 pub mod tables;
 
 pub use case::{list_cases, CaseData, CohortCase};
-pub use results::{from_csv, to_csv, Metric, ResultRow};
+pub use results::{from_csv, to_csv, ResultRow, Score};
 pub use run::{evaluate_cohort, EvaluationSettings, GivenParams};
 
 use std::path::{Path, PathBuf};
@@ -151,7 +152,7 @@ pub fn write_outputs(
         )?,
     ];
     if !rows.is_empty() {
-        for metric in Metric::ALL {
+        for metric in Score::ALL {
             let png = plot::box_plot_png(rows, metric)?;
             written.push(write(&format!("box_{}.png", metric.file_stem()), &png)?);
         }

@@ -4,7 +4,7 @@
 //! [`Transform`] mapping source-world to target-world out, with [`Diagnostics`].
 
 pub mod bcpd;
-pub mod cli;
+pub(crate) mod checks;
 pub mod clureg;
 pub mod coarse;
 pub mod cpd;
@@ -12,6 +12,7 @@ pub mod ffd;
 pub mod gmm;
 pub mod icp;
 pub mod method;
+pub(crate) mod normalise;
 pub mod procrustes;
 pub mod sicp;
 #[cfg(test)]

@@ -25,7 +25,6 @@
 pub mod downsample;
 mod estep;
 pub mod kernel_field;
-pub(crate) mod normalize;
 mod prior;
 
 pub use downsample::DownsampleMethod;
@@ -33,12 +32,12 @@ pub use kernel_field::{Kernel, KernelExpansionField};
 
 use crate::cancel::CancelFlag;
 use crate::pointcloud::KdTree;
-use crate::registration::icp::{rms_residual, validate_inputs};
+use crate::registration::checks::{rms_residual, validate_inputs};
+use crate::registration::normalise::{Normalisation, Spread};
 use crate::registration::transform::affine_matrix;
 use crate::registration::{Diagnostics, Registrar, Registration, RegistrationError, Transform};
 use estep::{match_points, LocalPairs, NystromBuffers, Products};
 use nalgebra::{Matrix3, Point3, Vector3};
-use normalize::Normalization;
 use prior::Prior;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -458,11 +457,11 @@ impl Bcpd {
         validate_inputs(source, target, MIN_POINTS)?;
         let degenerate =
             |c: &str| RegistrationError::Degenerate(format!("the {c} cloud has no spatial spread"));
-        let frame_x = Normalization::of(target).ok_or_else(|| degenerate("target"))?;
+        let frame_x =
+            Normalisation::of(target, Spread::CoordinateRms).ok_or_else(|| degenerate("target"))?;
         let frame_y = match p.normalization {
-            BcpdNormalization::Separate => {
-                Normalization::of(source).ok_or_else(|| degenerate("source"))?
-            }
+            BcpdNormalization::Separate => Normalisation::of(source, Spread::CoordinateRms)
+                .ok_or_else(|| degenerate("source"))?,
             BcpdNormalization::Target => frame_x,
         };
         let pick = |cloud: &[Point3<f64>], salt: u64| {
@@ -481,7 +480,7 @@ impl Bcpd {
         );
         // p ↦ σ_x (s R (p − μ_y)/σ_y + t) + μ_x
         let a = sol.rotation * (frame_x.scale * sol.scale / frame_y.scale);
-        let b = frame_x.scale * sol.translation + frame_x.mean - a * frame_y.mean;
+        let b = frame_x.scale * sol.translation + frame_x.centre - a * frame_y.centre;
         let transform =
             Transform::displacement(Arc::new(field)).then(Transform::linear(affine_matrix(&a, &b)));
         let target_tree =

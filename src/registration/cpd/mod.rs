@@ -19,8 +19,9 @@ pub mod rigid;
 pub use affine::CpdAffine;
 pub use rigid::CpdRigid;
 
+use super::checks::{invalid, rms_residual, validate_inputs};
 use super::gmm::{EStepMode, GaussianMixture, PairCache, Tiles};
-use super::icp::{invalid, rms_residual, validate_inputs};
+use super::normalise::{Normalisation, Spread};
 use super::procrustes::WeightedMoments;
 use super::{affine_matrix, Diagnostics, Registration, RegistrationError, Transform};
 use crate::cancel::CancelFlag;
@@ -39,6 +40,60 @@ pub(crate) struct EmSettings {
     pub kdtree_epsilon: f64,
     pub cluster_cell_fraction: f64,
 }
+
+/// The [`Registrar`](crate::registration::Registrar) of a CPD variant, and
+/// its `settings()`: the variant's parameter struct carries the
+/// [`EmSettings`] fields under the same names, the variant needs `needed`
+/// points in each cloud, and `|params, moments| m_step` is its M-step (the
+/// new normalised map from the soft correspondences). One definition, so the
+/// variants differ only in what differs: the M-step and their extra fields.
+macro_rules! cpd_registrar {
+    ($params:ty, $name:literal, $needed:expr, |$this:ident, $m:ident| $m_step:expr) => {
+        impl $params {
+            fn settings(&self) -> $crate::registration::cpd::EmSettings {
+                $crate::registration::cpd::EmSettings {
+                    w: self.w,
+                    max_iterations: self.max_iterations,
+                    tolerance: self.tolerance,
+                    sigma2: self.sigma2,
+                    kdtree_sigma_fraction: self.kdtree_sigma_fraction,
+                    kdtree_epsilon: self.kdtree_epsilon,
+                    cluster_cell_fraction: self.cluster_cell_fraction,
+                }
+            }
+        }
+
+        impl $crate::registration::Registrar for $params {
+            fn name(&self) -> &'static str {
+                $name
+            }
+
+            fn check_params(&self) -> Result<(), $crate::registration::RegistrationError> {
+                self.settings().check()
+            }
+
+            fn register(
+                &self,
+                source: &[nalgebra::Point3<f64>],
+                target: &[nalgebra::Point3<f64>],
+                cancel: &$crate::cancel::CancelFlag,
+            ) -> Result<$crate::registration::Registration, $crate::registration::RegistrationError>
+            {
+                let $this = self;
+                $crate::registration::cpd::register_em(
+                    $name,
+                    &self.settings(),
+                    source,
+                    target,
+                    cancel,
+                    $needed,
+                    |$m| $m_step,
+                )
+            }
+        }
+    };
+}
+pub(crate) use cpd_registrar;
 
 /// Clustering is used only while it cuts the E-step's pairs by at least this
 /// factor; below it the bookkeeping is not worth the approximation.
@@ -80,45 +135,29 @@ impl EmSettings {
     }
 }
 
-/// Centring and common scaling of both clouds.
-struct Normalisation {
-    source_centre: Vector3<f64>,
-    target_centre: Vector3<f64>,
-    length: f64,
+/// CPD's frames: each cloud centred on its own centroid, both scaled by the
+/// target's spread measured as [`Spread::PointRms`] (Myronenko & Song).
+struct Frames {
+    source: Normalisation,
+    target: Normalisation,
 }
 
-impl Normalisation {
+impl Frames {
     fn of(source: &[Point3<f64>], target: &[Point3<f64>]) -> Result<Self, RegistrationError> {
-        let (Some(cs), Some(ct)) = (centroid(source), centroid(target)) else {
+        let Some(cs) = centroid(source).filter(|_| !target.is_empty()) else {
             return Err(RegistrationError::Degenerate("empty cloud".into()));
         };
-        let mean_sq =
-            target.iter().map(|p| (p - ct).norm_squared()).sum::<f64>() / target.len() as f64;
-        let length = mean_sq.sqrt();
-        if length.is_nan() || length <= 0.0 {
-            return Err(RegistrationError::Degenerate(
-                "all target points coincide".into(),
-            ));
-        }
-        Ok(Normalisation {
-            source_centre: cs.coords,
-            target_centre: ct.coords,
-            length,
+        let target = Normalisation::of(target, Spread::PointRms)
+            .ok_or_else(|| RegistrationError::Degenerate("all target points coincide".into()))?;
+        Ok(Frames {
+            source: target.centred_at(cs.coords),
+            target,
         })
     }
 
-    fn source(&self, points: &[Point3<f64>]) -> Vec<Point3<f64>> {
-        points
-            .iter()
-            .map(|p| Point3::from((p.coords - self.source_centre) / self.length))
-            .collect()
-    }
-
-    fn target(&self, points: &[Point3<f64>]) -> Vec<Point3<f64>> {
-        points
-            .iter()
-            .map(|p| Point3::from((p.coords - self.target_centre) / self.length))
-            .collect()
+    /// The common unit length (mm).
+    fn length(&self) -> f64 {
+        self.target.scale
     }
 
     /// World map of the normalised `ŷ ↦ B ŷ + τ`.
@@ -127,7 +166,7 @@ impl Normalisation {
         linear: &Matrix3<f64>,
         translation: &Vector3<f64>,
     ) -> (Matrix3<f64>, Vector3<f64>) {
-        let t = self.target_centre + self.length * translation - linear * self.source_centre;
+        let t = self.target.centre + self.length() * translation - linear * self.source.centre;
         (*linear, t)
     }
 }
@@ -151,12 +190,12 @@ where
     let start = Instant::now();
     settings.check()?;
     validate_inputs(source, target, needed)?;
-    let norm = Normalisation::of(source, target)?;
-    let y = norm.source(source);
-    let x = norm.target(target);
+    let norm = Frames::of(source, target)?;
+    let y = norm.source.forward_all(source);
+    let x = norm.target.forward_all(target);
     let (n, m) = (x.len() as f64, y.len() as f64);
     let mut sigma2 = match settings.sigma2 {
-        Some(s) => s / (norm.length * norm.length),
+        Some(s) => s / (norm.length() * norm.length()),
         // Σₘₙ |xₙ − yₘ|² / (D N M) with both clouds centred
         None => {
             (x.iter().map(|p| p.coords.norm_squared()).sum::<f64>() / n
@@ -268,7 +307,7 @@ where
             method: method.to_string(),
             iterations,
             converged,
-            final_sigma2: Some(sigma2 * norm.length * norm.length),
+            final_sigma2: Some(sigma2 * norm.length() * norm.length()),
             final_rmse_mm: Some(final_rmse_mm),
             elapsed_s: start.elapsed().as_secs_f64(),
             source_points: source.len(),
