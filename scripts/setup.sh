@@ -38,3 +38,29 @@ if ! { [ -x /usr/sbin/Orthanc ] && [ -e /usr/share/orthanc/plugins/libOrthancDic
     echo "setup.sh: not root or no apt-get: install orthanc and orthanc-dicomweb for the PACS tests" >&2
   fi
 fi
+
+# The /ui/ viewer's browser tests (tests/ui_browser.rs) drive the Debian
+# chromium (software WebGL, SwiftShader) with puppeteer-core, installed with
+# the viewer's pinned niivue from ui/package-lock.json (npm ci verifies every
+# tarball against the lock file's integrity; nothing else is fetched, no
+# browser is downloaded). The page itself serves ui/vendor/niivue-*.umd.js,
+# embedded at build time; tests/ui_assets.rs checks it equals the installed
+# package's dist/niivue.umd.js (after a version bump: npm install in ui/, then
+# cp ui/node_modules/@niivue/niivue/dist/niivue.umd.js ui/vendor/niivue-<version>.umd.js).
+if ! command -v chromium >/dev/null 2>&1 || ! command -v npm >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    missing="chromium"
+    command -v npm >/dev/null 2>&1 || missing="$missing nodejs npm"
+    # shellcheck disable=SC2086
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing >/dev/null \
+      || { DEBIAN_FRONTEND=noninteractive apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing >/dev/null; }
+  else
+    echo "setup.sh: not root or no apt-get: install chromium, nodejs and npm for the browser tests (tests/ui_browser.rs fails without them)" >&2
+  fi
+fi
+if command -v npm >/dev/null 2>&1; then
+  # skip when node_modules was installed after the lock file last changed
+  if ! [ ui/node_modules/.package-lock.json -nt ui/package-lock.json ]; then
+    (cd ui && PUPPETEER_SKIP_DOWNLOAD=1 npm ci --no-audit --no-fund --loglevel=error)
+  fi
+fi

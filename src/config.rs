@@ -131,6 +131,11 @@ pub struct Config {
     /// [retries=N]` (repeatable; `;`-separated in the environment; docs/pacs.md).
     #[arg(long = "pacs", env = "CARDIOFUSE_PACS", value_delimiter = ';')]
     pub pacs: Vec<String>,
+
+    /// A browser origin (`https://host[:port]`, exact, no wildcard) whose pages may
+    /// call the API (CORS); repeatable, `,`-separated in the environment. None: CORS off.
+    #[arg(long = "cors-origin", env = "CARDIOFUSE_CORS_ORIGIN", value_delimiter = ',')]
+    pub cors_origin: Vec<String>,
 }
 
 /// A setting combination that cannot work; the message names the flags.
@@ -233,6 +238,8 @@ impl Config {
             return Err(ConfigError("--max-upload-files must be at least 1".into()));
         }
         self.pacs_endpoints()?;
+        crate::service::ui::cors_layer(&self.cors_origin)
+            .map_err(|e| ConfigError(e.to_string()))?;
         Ok(())
     }
 }

@@ -16,6 +16,7 @@ pub mod jobs;
 pub mod openapi;
 pub mod pull;
 pub mod studies;
+pub mod ui;
 
 use crate::config::Config;
 use crate::jobs::{JobRunner, JobSystem, PipelineRunner};
@@ -342,9 +343,12 @@ pub fn router(state: AppState) -> Router {
     let (api, doc) = openapi::api_router(upload_limit).split_for_parts();
     let metrics = Arc::clone(&state.metrics);
     let json_limit = state.config.max_json_bytes;
-    Router::new()
+    // validated at build; an invalid origin cannot reach here
+    let cors = ui::cors_layer(&state.config.cors_origin).unwrap_or_default();
+    let router = Router::new()
         .merge(api)
         .merge(utoipa_swagger_ui::SwaggerUi::new("/docs").url("/openapi.json", doc))
+        .merge(ui::router())
         .with_state(state)
         .layer(DefaultBodyLimit::max(json_limit))
         .layer(middleware::from_fn_with_state(metrics, observe_http))
@@ -361,5 +365,10 @@ pub fn router(state: AppState) -> Router {
                 tracing::info_span!("http", method = %req.method(), path = %req.uri().path(), request_id = %id)
             }),
         )
-        .layer(SetRequestIdLayer::new(request_id, MakeRequestUuid))
+        .layer(SetRequestIdLayer::new(request_id, MakeRequestUuid));
+    // outermost: a preflight is answered before any other layer (auth included) sees it
+    match cors {
+        Some(cors) => router.layer(cors),
+        None => router,
+    }
 }
