@@ -134,7 +134,11 @@ pub struct Config {
 
     /// A browser origin (`https://host[:port]`, exact, no wildcard) whose pages may
     /// call the API (CORS); repeatable, `,`-separated in the environment. None: CORS off.
-    #[arg(long = "cors-origin", env = "CARDIOFUSE_CORS_ORIGIN", value_delimiter = ',')]
+    #[arg(
+        long = "cors-origin",
+        env = "CARDIOFUSE_CORS_ORIGIN",
+        value_delimiter = ','
+    )]
     pub cors_origin: Vec<String>,
 }
 

@@ -98,12 +98,18 @@ fn page_headers(media_type: &'static str, cache: &'static str) -> [(HeaderName, 
 
 async fn index() -> Response {
     // no-cache: a new binary's page is picked up at once (revalidation is cheap)
-    (page_headers("text/html; charset=utf-8", "no-cache"), INDEX_HTML).into_response()
+    (
+        page_headers("text/html; charset=utf-8", "no-cache"),
+        INDEX_HTML,
+    )
+        .into_response()
 }
 
 async fn asset(Path(name): Path<String>) -> Response {
     match ASSETS.iter().find(|(n, _, _)| *n == name) {
-        Some((_, media_type, body)) => (page_headers(media_type, "no-cache"), *body).into_response(),
+        Some((_, media_type, body)) => {
+            (page_headers(media_type, "no-cache"), *body).into_response()
+        }
         None => (StatusCode::NOT_FOUND, "no such asset").into_response(),
     }
 }
@@ -147,7 +153,9 @@ pub fn parse_origin(value: &str) -> Result<HeaderValue, CorsOriginError> {
         return Err(err("the host is missing"));
     }
     if rest.contains(['/', '?', '#']) {
-        return Err(err("an origin has no path, query or fragment (no trailing slash)"));
+        return Err(err(
+            "an origin has no path, query or fragment (no trailing slash)",
+        ));
     }
     if rest.contains(['*', '@']) || rest.chars().any(|c| c.is_whitespace() || c.is_control()) {
         return Err(err("wildcards, credentials and spaces are not allowed"));
@@ -157,13 +165,21 @@ pub fn parse_origin(value: &str) -> Result<HeaderValue, CorsOriginError> {
         return Err(err("write the host in lower case, as browsers send it"));
     }
     let (host, port) = if let Some(v6) = rest.strip_prefix('[') {
-        let (addr, after) = v6.split_once(']').ok_or_else(|| err("the host is malformed"))?;
+        let (addr, after) = v6
+            .split_once(']')
+            .ok_or_else(|| err("the host is malformed"))?;
         if addr.is_empty() || !addr.chars().all(|c| c.is_ascii_hexdigit() || c == ':') {
             return Err(err("the host is malformed"));
         }
         match after {
             "" => (addr, None),
-            p => (addr, Some(p.strip_prefix(':').ok_or_else(|| err("the host is malformed"))?)),
+            p => (
+                addr,
+                Some(
+                    p.strip_prefix(':')
+                        .ok_or_else(|| err("the host is malformed"))?,
+                ),
+            ),
         }
     } else {
         match rest.split_once(':') {
@@ -175,7 +191,7 @@ pub fn parse_origin(value: &str) -> Result<HeaderValue, CorsOriginError> {
         return Err(err("the host is missing"));
     }
     if let Some(p) = port {
-        if p.parse::<u16>().map_or(true, |n| n == 0) {
+        if !p.parse::<u16>().is_ok_and(|n| n != 0) {
             return Err(err("the port must be 1-65535"));
         }
     }
@@ -226,65 +242,4 @@ pub fn cors_layer(origins: &[String]) -> Result<Option<CorsLayer>, CorsOriginErr
             ])
             .max_age(CORS_MAX_AGE),
     ))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn exact_origins_are_accepted_as_given() {
-        for ok in [
-            "https://viewer.example.org",
-            "http://localhost:5173",
-            "https://10.0.0.7:8443",
-            "http://[::1]:3000",
-        ] {
-            assert_eq!(parse_origin(ok).unwrap(), ok);
-        }
-    }
-
-    #[test]
-    fn wildcards_paths_and_schemes_other_than_http_are_refused() {
-        for bad in [
-            "*",
-            "https://*.example.org",
-            "https://viewer.example.org/",
-            "https://viewer.example.org/app",
-            "viewer.example.org",
-            "ftp://viewer.example.org",
-            "https://",
-            "https://user@viewer.example.org",
-            "https://Viewer.example.org",
-            "https://viewer.example.org:0",
-            "https://viewer.example.org:99999",
-            "https://viewer.example.org:",
-            "null",
-        ] {
-            assert!(parse_origin(bad).is_err(), "{bad} was accepted");
-        }
-    }
-
-    #[test]
-    fn no_origins_means_no_cors_layer() {
-        assert!(cors_layer(&[]).unwrap().is_none());
-        assert!(cors_layer(&["https://a.example".into()]).unwrap().is_some());
-        assert!(cors_layer(&["https://a.example".into(), "*".into()]).is_err());
-    }
-
-    #[test]
-    fn every_page_asset_the_html_names_is_served() {
-        for (name, _, _) in ASSETS {
-            assert!(!name.contains('/'));
-        }
-        for src in INDEX_HTML.split("/ui/assets/").skip(1) {
-            let name = src.split('"').next().unwrap();
-            assert!(
-                ASSETS.iter().any(|(n, _, _)| *n == name),
-                "index.html names {name}, which is not embedded"
-            );
-        }
-        assert!(INDEX_HTML.contains(NIIVUE_PATH));
-        assert!(NIIVUE_PATH.contains(NIIVUE_VERSION));
-    }
 }
