@@ -6,6 +6,8 @@ COPY Cargo.toml Cargo.lock ./
 COPY src ./src
 COPY migrations ./migrations
 COPY openapi ./openapi
+# the /ui/ page and its vendored niivue bundle are embedded in the binary (src/service/ui.rs)
+COPY ui ./ui
 # Cargo.toml declares the benches: the manifest does not load without them
 COPY benches ./benches
 RUN cargo build --release --locked --bin cardiofuse \

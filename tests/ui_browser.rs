@@ -222,6 +222,16 @@ async fn page_uploads_and_submits_a_phantom_follows_it_live_and_renders_the_fuse
         .await
         .unwrap();
 
+    // no console errors: a Content-Security-Policy violation or a failed load would show here
+    let errors: Vec<&Value> = report["console"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|l| l.as_str().unwrap().starts_with("error"))
+        .collect();
+    assert!(errors.is_empty(), "{errors:#?}");
+    assert_eq!(report["failedRequests"], Value::Array(vec![]), "{report:#}");
+
     // submitted from the page, followed live in the list over SSE
     let job_id = report["jobId"]
         .as_str()

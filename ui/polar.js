@@ -36,7 +36,7 @@ function wedgePath(cx, cy, radius, { rho, theta }) {
 
 /// Colour of a percentage of the best segment: dark red → yellow → white (as the overlay's warm map).
 export function uptakeColour(percent) {
-  if (percent === null || percent === undefined) return "#555";
+  if (percent === null || percent === undefined) return "#8a8a8a"; // no data: grey, black label still readable
   const f = Math.max(0, Math.min(1, percent / 100));
   const r = Math.round(120 + 135 * Math.min(1, f * 1.6));
   const g = Math.round(255 * Math.max(0, (f - 0.35) / 0.65));
