@@ -339,6 +339,8 @@ async fn page_uploads_and_submits_a_phantom_follows_it_live_and_renders_the_fuse
         "surface pixels {with} shown, {without} hidden"
     );
 
+    assert_eq!(report["meshesShown"], serde_json::json!([true, true, true]));
+
     // the polar map moves the crosshair into the segment chosen
     let polar: Value = app
         .client

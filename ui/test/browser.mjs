@@ -142,6 +142,11 @@ async function flow(page, [cta, spect, method, dx, dy, dz]) {
     await new Promise((r) => setTimeout(r, 300));
     await (await page.$("#viewer")).screenshot({ path: join(out, name) });
   };
+  // the overlay pair without the point layers, so that no surface point can sit on the pixel
+  const toggleMeshes = async () => {
+    for (const box of await page.$$("[data-mesh]")) await box.click();
+  };
+  await toggleMeshes();
   await setRange("#threshold", 0);
   await page.select("#colormap", "warm");
   await setRange("#opacity", 100);
@@ -150,10 +155,10 @@ async function flow(page, [cta, spect, method, dx, dy, dz]) {
   await shot("no_overlay.png");
   await setRange("#opacity", 60);
   await setRange("#threshold", 30);
-  await shot("surfaces.png");
-  for (const box of await page.$$("[data-mesh]")) await box.click();
   await shot("no_surfaces.png");
-  for (const box of await page.$$("[data-mesh]")) await box.click();
+  await toggleMeshes();
+  await shot("surfaces.png");
+  report.meshesShown = await page.$$eval("[data-mesh]", (b) => b.map((e) => e.checked));
 
   // polar map: keyboard to segment 7 (Tab to it, Enter) and read where the crosshair went
   await page.$eval('#polar .segment[data-segment="7"]', (e) => e.focus());
