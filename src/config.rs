@@ -97,6 +97,65 @@ pub struct Config {
     #[arg(long, env = "CARDIOFUSE_SHUTDOWN_GRACE_MS", default_value_t = 20_000)]
     pub shutdown_grace_ms: u64,
 
+    /// A connection must deliver a whole request head within this time, ms; hyper
+    /// starts the same timer when a kept-alive connection waits for its next
+    /// request, so it is also the idle timeout (slowloris clients are closed).
+    #[arg(long, env = "CARDIOFUSE_HEADER_READ_TIMEOUT_MS", default_value_t = 10_000)]
+    pub header_read_timeout_ms: u64,
+
+    /// Longest time one request (body upload and handler) may take, ms; then 408.
+    #[arg(long, env = "CARDIOFUSE_REQUEST_TIMEOUT_MS", default_value_t = 1_800_000)]
+    pub request_timeout_ms: u64,
+
+    /// Slowest accepted request body, bytes per second averaged over each
+    /// `--body-rate-window-ms`; slower bodies end in 408 (0 disables).
+    #[arg(long, env = "CARDIOFUSE_MIN_BODY_RATE", default_value_t = 4_096)]
+    pub min_body_rate: u64,
+
+    /// Window over which the body rate is measured, ms.
+    #[arg(long, env = "CARDIOFUSE_BODY_RATE_WINDOW_MS", default_value_t = 10_000)]
+    pub body_rate_window_ms: u64,
+
+    /// Most open client connections; more are answered 503 and closed at once.
+    #[arg(long, env = "CARDIOFUSE_MAX_CONNECTIONS", default_value_t = 512)]
+    pub max_connections: usize,
+
+    /// On shutdown, how long open connections may finish their request before they are cut, ms.
+    #[arg(long, env = "CARDIOFUSE_SHUTDOWN_DRAIN_MS", default_value_t = 10_000)]
+    pub shutdown_drain_ms: u64,
+
+    /// Uploads decoded at once (each may hold `--max-decompressed-bytes` plus
+    /// four bytes per voxel of `--max-voxels`); a full gate answers 503 with Retry-After.
+    #[arg(long, env = "CARDIOFUSE_DECODE_SLOTS", default_value_t = 2)]
+    pub decode_slots: usize,
+
+    /// Memory the decode slots may use together, bytes; the server refuses to
+    /// start when `--decode-slots` × the per-upload decode budget exceeds it.
+    #[arg(long, env = "CARDIOFUSE_DECODE_MEMORY_BUDGET_BYTES", default_value_t = 12 << 30)]
+    pub decode_memory_budget_bytes: u64,
+
+    /// Largest header block of one multipart part, bytes; more is 400.
+    #[arg(long, env = "CARDIOFUSE_MAX_PART_HEADER_BYTES", default_value_t = 8 << 10)]
+    pub max_part_header_bytes: usize,
+
+    /// Free space kept on the data directory's file system: an upload whose
+    /// Content-Length would eat into it is refused with 507 before it is read, bytes.
+    #[arg(long, env = "CARDIOFUSE_DISK_RESERVE_BYTES", default_value_t = 256 << 20)]
+    pub disk_reserve_bytes: u64,
+
+    /// Longest wall-clock time one job attempt may run before it fails with
+    /// `urn:cardiofuse:problem:deadline-exceeded` (its lease is no longer renewed), ms.
+    #[arg(long, env = "CARDIOFUSE_JOB_DEADLINE_MS", default_value_t = 3_600_000)]
+    pub job_deadline_ms: u64,
+
+    /// Server-sent event streams open at once; more are 503.
+    #[arg(long, env = "CARDIOFUSE_MAX_EVENT_STREAMS", default_value_t = 64)]
+    pub max_event_streams: usize,
+
+    /// Longest life of one server-sent event stream, ms; the client reconnects.
+    #[arg(long, env = "CARDIOFUSE_EVENT_STREAM_MAX_MS", default_value_t = 600_000)]
+    pub event_stream_max_ms: u64,
+
     /// ONNX Runtime library (`libonnxruntime.so`) for the segmentation U-Nets;
     /// default: `ORT_DYLIB_PATH`, else the one `scripts/setup.sh` installs in `./.venv`.
     #[arg(long, env = "ORT_DYLIB_PATH")]
@@ -204,6 +263,14 @@ impl Config {
         }
     }
 
+    /// The most memory one upload's decode may hold: every byte read or
+    /// inflated (charged to `--max-decompressed-bytes`) plus the `f32` volume
+    /// (`--max-voxels` × 4).
+    pub fn decode_budget_per_upload(&self) -> u64 {
+        self.max_decompressed_bytes
+            .saturating_add(self.max_voxels.saturating_mul(4))
+    }
+
     /// The `--pacs` servers, secrets read.
     ///
     /// # Errors
@@ -232,6 +299,37 @@ impl Config {
         if self.max_upload_files == 0 {
             return Err(ConfigError("--max-upload-files must be at least 1".into()));
         }
+        for (flag, v) in [
+            ("--header-read-timeout-ms", self.header_read_timeout_ms),
+            ("--request-timeout-ms", self.request_timeout_ms),
+            ("--body-rate-window-ms", self.body_rate_window_ms),
+            ("--shutdown-drain-ms", self.shutdown_drain_ms),
+            ("--job-deadline-ms", self.job_deadline_ms),
+            ("--event-stream-max-ms", self.event_stream_max_ms),
+        ] {
+            if v == 0 {
+                return Err(ConfigError(format!("{flag} must be positive")));
+            }
+        }
+        if self.max_connections == 0 || self.decode_slots == 0 || self.max_event_streams == 0 {
+            return Err(ConfigError(
+                "--max-connections, --decode-slots and --max-event-streams must be at least 1"
+                    .into(),
+            ));
+        }
+        let per_upload = self.decode_budget_per_upload();
+        let needed = per_upload.saturating_mul(self.decode_slots as u64);
+        if needed > self.decode_memory_budget_bytes {
+            return Err(ConfigError(format!(
+                "--decode-slots ({}) x the per-upload decode budget ({per_upload} bytes: \
+                 --max-decompressed-bytes {} + 4 x --max-voxels {}) = {needed} bytes exceeds \
+                 --decode-memory-budget-bytes ({}); lower the slots or the limits, or raise the budget",
+                self.decode_slots,
+                self.max_decompressed_bytes,
+                self.max_voxels,
+                self.decode_memory_budget_bytes
+            )));
+        }
         self.pacs_endpoints()?;
         Ok(())
     }
@@ -258,6 +356,32 @@ mod tests {
         assert_eq!(cfg.retry_backoff(2), Duration::from_millis(200));
         assert_eq!(cfg.retry_backoff(3), Duration::from_millis(350));
         assert_eq!(cfg.retry_backoff(60), Duration::from_millis(350));
+    }
+
+    #[test]
+    fn decode_slots_that_do_not_fit_the_memory_budget_are_refused_naming_the_flags() {
+        let mut cfg = Config::with_data_dir("d", "127.0.0.1:0".parse().unwrap());
+        cfg.max_decompressed_bytes = 1 << 30;
+        cfg.max_voxels = 1 << 20;
+        let per_upload = (1u64 << 30) + (4 << 20);
+        cfg.decode_slots = 3;
+        cfg.decode_memory_budget_bytes = 3 * per_upload;
+        cfg.validate().unwrap();
+        cfg.decode_memory_budget_bytes = 3 * per_upload - 1;
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("--decode-slots (3)"), "{err}");
+        assert!(err.contains("--decode-memory-budget-bytes"), "{err}");
+    }
+
+    #[test]
+    fn zero_timeouts_are_refused() {
+        let mut cfg = Config::with_data_dir("d", "127.0.0.1:0".parse().unwrap());
+        cfg.header_read_timeout_ms = 0;
+        assert!(cfg
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("--header-read-timeout-ms"));
     }
 
     #[test]

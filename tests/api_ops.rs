@@ -24,11 +24,11 @@ async fn healthz_and_readyz_report_ok_with_every_check() {
 }
 
 #[tokio::test]
-async fn readyz_is_503_when_free_disk_is_below_the_threshold() {
+async fn readyz_reports_low_free_disk_but_stays_ready_so_deletes_still_reach_it() {
     let dir = tempfile::tempdir().unwrap();
     let app = TestApp::start_in(dir.path(), |c| c.min_free_disk_bytes = u64::MAX).await;
     let (s, r) = app.get_json("/readyz").await;
-    assert_eq!(s, 503);
+    assert_eq!(s, 200, "{r}");
     let disk = r["checks"]
         .as_array()
         .unwrap()

@@ -288,3 +288,30 @@ fn zip_with_no_dicom_or_too_many_entries_is_rejected() {
     let err = load_dicom_zip_bytes(&many, &tight).unwrap_err();
     assert_eq!(err.status_class(), ErrorClass::TooLarge, "{err}");
 }
+
+/// Regression: each deflated part was checked against the whole limit on its
+/// own, so many small deflated parts could together inflate to many times it.
+#[test]
+fn deflated_parts_are_charged_to_the_study_budget_together() {
+    let deflated = "1.2.840.10008.1.2.1.99";
+    let files: Vec<Vec<u8>> = (0..3)
+        .map(|k| CtSlice::at(2.0 * k as f64, "2.25.5").bytes_in(deflated))
+        .collect();
+    let compressed: u64 = files.iter().map(|f| f.len() as u64).sum();
+    // one native file bounds one inflated data set from above
+    let native = CtSlice::at(0.0, "2.25.5").bytes().len() as u64;
+    let refs: Vec<&[u8]> = files.iter().map(Vec::as_slice).collect();
+    let with_limit = |limit: u64| {
+        let options = LoadOptions {
+            max_decompressed_bytes: limit,
+            ..LoadOptions::default()
+        };
+        load_dicom_bytes(&refs, &options)
+    };
+    // room for every part's inflated data set: loads
+    with_limit(compressed + 3 * native).unwrap();
+    // room for about one: each part alone fits, all three do not
+    let err = with_limit(compressed + native).expect_err("three inflated parts past the limit");
+    assert_eq!(err.status_class(), ErrorClass::TooLarge, "{err}");
+    assert!(err.to_string().contains("inflated data set"), "{err}");
+}

@@ -22,6 +22,21 @@ impl ByteBudget {
         self.limit - self.used
     }
 
+    /// Charges `bytes` held in memory by other means (an inflated data set).
+    ///
+    /// # Errors
+    /// [`ImagingError::TooLarge`] when they do not fit what remains.
+    pub(crate) fn charge(&mut self, bytes: u64, what: &str) -> Result<(), ImagingError> {
+        if bytes > self.remaining() {
+            return Err(ImagingError::too_large(format!(
+                "{what} takes the study past the limit of {} bytes read",
+                self.limit
+            )));
+        }
+        self.used += bytes;
+        Ok(())
+    }
+
     /// Reads `source` to its end, failing as soon as the budget is exceeded
     /// (reading stops one byte past the remaining budget, whatever the source
     /// declares). `size_hint` (untrusted) only sizes the first allocation.
@@ -76,6 +91,16 @@ mod tests {
                 .len(),
             4
         );
+    }
+
+    #[test]
+    fn charges_count_against_the_same_budget_as_reads() {
+        let mut b = ByteBudget::new(10);
+        b.charge(6, "inflated").unwrap();
+        assert!(b.charge(5, "more").is_err());
+        assert!(b.read_all(&[1u8; 5][..], "c", 5, false).is_err());
+        b.charge(4, "rest").unwrap();
+        assert_eq!(b.remaining(), 0);
     }
 
     #[test]

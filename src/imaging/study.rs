@@ -160,7 +160,7 @@ pub fn load_study(inputs: &[PathBuf], options: &LoadOptions) -> Result<LoadedStu
                     ))
                 })
                 .collect::<Result<Vec<_>, ImagingError>>()?;
-            load_files(files, options)
+            load_files(files, options, &mut budget)
         }
     }
 }

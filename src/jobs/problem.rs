@@ -17,6 +17,17 @@ pub fn problem(slug: &str, title: &str, status: u16, detail: &str) -> Value {
 /// stay in the log; the problem only names the stage.
 pub fn from_pipeline_error(e: &PipelineError, stage: Option<&str>) -> Value {
     let stage = stage.unwrap_or("start");
+    if storage_full(e) {
+        return problem(
+            "insufficient-storage",
+            "Insufficient storage",
+            507,
+            &format!(
+                "the server's storage filled up in stage `{stage}`; nothing was published; \
+                 submit the job again when space has been freed"
+            ),
+        );
+    }
     match e {
         PipelineError::SingularTransform { .. } => problem(
             "singular-transform",
@@ -36,7 +47,7 @@ pub fn from_pipeline_error(e: &PipelineError, stage: Option<&str>) -> Value {
             "models-unavailable",
             "Segmentation models unavailable",
             503,
-            &e.to_string(),
+            &crate::service::error::redact_paths(&e.to_string()),
         ),
         // what the studies do not show (no LV found, no LV-RV contact, a
         // registration that diverged): the message says which stage and why
@@ -69,6 +80,34 @@ pub fn from_pipeline_error(e: &PipelineError, stage: Option<&str>) -> Value {
             &format!("the pipeline failed in stage `{stage}` because of a server-side error"),
         ),
     }
+}
+
+/// Whether an I/O error in `e`'s source chain says the file system is full.
+fn storage_full(e: &PipelineError) -> bool {
+    let mut source: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(err) = source {
+        if let Some(io) = err.downcast_ref::<std::io::Error>() {
+            if crate::service::error::is_storage_full(io) {
+                return true;
+            }
+        }
+        source = err.source();
+    }
+    false
+}
+
+/// The problem recorded when an attempt ran past its deadline.
+pub fn deadline_exceeded(deadline_ms: u64, stage: Option<&str>) -> Value {
+    problem(
+        "deadline-exceeded",
+        "Job deadline exceeded",
+        422,
+        &format!(
+            "the job was stopped in stage `{}` after running {deadline_ms} ms, its deadline; \
+             submit it with fewer iterations or points, or ask the operator to raise --job-deadline-ms",
+            stage.unwrap_or("start")
+        ),
+    )
 }
 
 /// The problem recorded when an attempt panicked.

@@ -47,6 +47,8 @@ enum StopReason {
     Shutdown,
     /// Another worker holds the lease now: write nothing.
     LeaseLost,
+    /// The attempt ran past `--job-deadline-ms`: the job fails.
+    Deadline,
 }
 
 /// A running attempt as the process sees it.
@@ -416,6 +418,8 @@ impl JobSystem {
 
         let mut heartbeat = tokio::time::interval(self.config.heartbeat());
         heartbeat.tick().await;
+        let deadline = tokio::time::sleep(Duration::from_millis(self.config.job_deadline_ms));
+        tokio::pin!(deadline);
         let mut stage: Option<String> = None;
         let mut last_write = Instant::now() - PROGRESS_WRITE_INTERVAL;
         let mut pending: Option<(String, f64)> = None;
@@ -440,6 +444,11 @@ impl JobSystem {
                         self.write_progress(lease, &s, f, &format!("stage {s}"), running).await;
                         last_write = Instant::now();
                     }
+                    // past its deadline the attempt keeps no claim: if it ignores
+                    // the cancel flag, its lease expires like a dead worker's
+                    if running.reason() == Some(StopReason::Deadline) {
+                        continue;
+                    }
                     match self.store.heartbeat(lease, now_ms(), self.config.lease_ms as i64).await {
                         Ok(Heartbeat::Renewed { cancel_requested: true }) => running.stop(StopReason::User),
                         Ok(Heartbeat::Renewed { .. }) => {}
@@ -449,6 +458,10 @@ impl JobSystem {
                 }
                 _ = self.release_running.cancelled(), if running.reason().is_none() => {
                     running.stop(StopReason::Shutdown);
+                }
+                _ = &mut deadline, if running.reason().is_none() => {
+                    tracing::warn!(job = %job.id, stage = stage.as_deref(), deadline_ms = self.config.job_deadline_ms, "job deadline exceeded; stopping it");
+                    running.stop(StopReason::Deadline);
                 }
                 r = &mut done_rx => break r,
             }
@@ -472,6 +485,9 @@ impl JobSystem {
             Ok(Ok(Err(PipelineError::Cancelled))) => match running.reason() {
                 Some(StopReason::LeaseLost) => None,
                 Some(StopReason::Shutdown) => Some(AttemptEnd::Released),
+                Some(StopReason::Deadline) => Some(AttemptEnd::Failed {
+                    error: problem::deadline_exceeded(self.config.job_deadline_ms, stage),
+                }),
                 _ => Some(AttemptEnd::Cancelled),
             },
             Ok(Ok(Err(e))) => {
@@ -501,12 +517,21 @@ impl JobSystem {
                     self.metrics.observe_stage(name, *seconds);
                 }
                 let artifacts_dir = layout.job_artifacts_dir(job.id);
-                let published = tokio::task::spawn_blocking(move || {
+                let mut publishing = tokio::task::spawn_blocking(move || {
                     publish(&output, &work_dir, &artifacts_dir).map(|a| (a, output))
-                })
-                .await
-                .map_err(std::io::Error::other)
-                .and_then(|r| r);
+                });
+                // hashing and fsyncing large results takes a while: keep the lease
+                let published = loop {
+                    tokio::select! {
+                        r = &mut publishing => break r,
+                        _ = heartbeat.tick() => {
+                            if let Err(e) = self.store.heartbeat(lease, now_ms(), self.config.lease_ms as i64).await {
+                                tracing::error!(job = %job.id, error = %e, "lease renewal failed while publishing");
+                            }
+                        }
+                    }
+                };
+                let published = published.map_err(std::io::Error::other).and_then(|r| r);
                 match published {
                     Ok((artifacts, output)) => Some(AttemptEnd::Succeeded {
                         artifacts,

@@ -410,8 +410,75 @@ fn checked_matrix(rows: &RowMajor4) -> Result<Matrix4<f64>, InvalidSpec> {
     Ok(m)
 }
 
+/// Most iterations a job may ask of any loop (parameters whose name holds
+/// `iteration`): one request must not hold the only job slot for hours.
+pub const MAX_ITERATIONS: u64 = 10_000;
+
+/// Largest count a job may set for any other integer parameter (points,
+/// samples, landmarks, ranks, downsampling targets).
+pub const MAX_COUNT: u64 = 100_000;
+
+/// Largest control-point lattice per FFD level (`levels` entries), and the most levels.
+pub const MAX_LATTICE: u64 = 64;
+
+/// Most FFD levels.
+pub const MAX_LEVELS: usize = 8;
+
+/// Most surface points a job may keep (`surface.target_points`; 0, "keep
+/// all", is for the command line only).
+pub const MAX_TARGET_POINTS: usize = 50_000;
+
+/// Checks the upper bounds of every integer in a resolved parameter object
+/// (`what` names it in the message): the methods check their own ranges,
+/// this bounds the work a job may ask for.
+fn check_work_bounds(what: &str, value: &serde_json::Value) -> Result<(), InvalidSpec> {
+    fn walk(path: &str, key: &str, v: &serde_json::Value) -> Result<(), InvalidSpec> {
+        match v {
+            serde_json::Value::Object(map) => {
+                for (k, v) in map {
+                    walk(&format!("{path}.{k}"), k, v)?;
+                }
+                Ok(())
+            }
+            serde_json::Value::Array(items) => {
+                if key == "levels" && items.len() > MAX_LEVELS {
+                    return invalid(format!(
+                        "{path} has {} levels; at most {MAX_LEVELS}",
+                        items.len()
+                    ));
+                }
+                items.iter().try_for_each(|v| walk(path, key, v))
+            }
+            serde_json::Value::Number(n) => {
+                let Some(n) = n.as_u64() else { return Ok(()) };
+                let bound = if key == "seed" {
+                    return Ok(());
+                } else if key.contains("iteration") {
+                    MAX_ITERATIONS
+                } else if key == "levels" {
+                    MAX_LATTICE
+                } else {
+                    MAX_COUNT
+                };
+                if n > bound {
+                    return invalid(format!("{path} is {n}; at most {bound}"));
+                }
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+    walk(what, "", value)
+}
+
 fn checked_surface(surface: Option<SurfaceOptions>) -> Result<SurfaceOptions, InvalidSpec> {
     let surface = surface.unwrap_or_default();
+    let n = surface.target_points;
+    if !(1..=MAX_TARGET_POINTS).contains(&n) {
+        return invalid(format!(
+            "surface.target_points must lie in [1, {MAX_TARGET_POINTS}] (got {n})"
+        ));
+    }
     let s = surface.smoothing_voxels;
     if !(s.is_finite() && (0.0..=MAX_SMOOTHING_VOXELS).contains(&s)) {
         return invalid(format!(
@@ -452,6 +519,7 @@ fn registration_method(
     method
         .check_params()
         .map_err(|e| InvalidSpec(format!("method `{name}`: {e}")))?;
+    check_work_bounds(&format!("method `{name}`: params"), &method.params_json())?;
     Ok(method)
 }
 
@@ -553,7 +621,14 @@ impl JobSpec {
             compare,
             coarse_registration,
             surface: checked_surface(o.surface)?,
-            landmarks: LandmarkStageParams::from_job_json(o.landmarks.as_ref())?,
+            landmarks: {
+                let l = LandmarkStageParams::from_job_json(o.landmarks.as_ref())?;
+                check_work_bounds(
+                    "landmarks",
+                    &serde_json::to_value(&l).map_err(|e| InvalidSpec(e.to_string()))?,
+                )?;
+                l
+            },
             truth: o.truth,
         })))
     }
@@ -696,6 +771,42 @@ mod tests {
 
     /// Regression: a landmark setting out of its range (or the coarse scale
     /// limit) passed the submission and failed the job at its landmark stage.
+    #[test]
+    fn runaway_work_parameters_are_refused_at_parse() {
+        use serde_json::json;
+        for (key, value) in [
+            ("max_iterations", json!(MAX_ITERATIONS + 1)),
+            ("downsample", json!(MAX_COUNT + 1)),
+        ] {
+            let mut o = options("bcpd++");
+            o.params.insert(key.into(), value);
+            let msg = refused(o);
+            assert!(msg.contains(key), "{key}: {msg}");
+        }
+        let mut o = options("ffd");
+        o.params.insert("levels".into(), json!([4, MAX_LATTICE + 1]));
+        assert!(refused(o).contains("levels"));
+        let mut o = options("ffd");
+        o.params.insert("levels".into(), json!(vec![4; MAX_LEVELS + 1]));
+        assert!(refused(o).contains("levels"));
+        for n in [0, MAX_TARGET_POINTS + 1] {
+            let mut o = options("bcpd++");
+            o.surface = Some(SurfaceOptions {
+                target_points: n,
+                smoothing_voxels: 1.0,
+            });
+            assert!(refused(o).contains("target_points"), "{n}");
+        }
+        let mut o = options("bcpd++");
+        o.landmarks = Some(json!({"cta": {"axis": {"iterations": MAX_ITERATIONS + 1}}}));
+        assert!(refused(o).contains("iterations"));
+        // the bounds admit every default and the documented maxima
+        let mut o = options("bcpd++");
+        o.params
+            .insert("max_iterations".into(), json!(MAX_ITERATIONS));
+        JobSpec::parse(o).unwrap();
+    }
+
     #[test]
     fn out_of_range_landmark_settings_are_refused_at_parse() {
         let cases = [

@@ -37,6 +37,8 @@ pub struct AppError {
     detail: Option<String>,
     /// Server-side cause, logged, never sent.
     cause: Option<String>,
+    /// Seconds for a `Retry-After` header (a full gate).
+    retry_after: Option<u32>,
 }
 
 impl AppError {
@@ -53,6 +55,37 @@ impl AppError {
             title,
             detail: Some(detail.into()),
             cause: None,
+            retry_after: None,
+        }
+    }
+
+    /// Adds `Retry-After: secs` (a capacity limit the client should wait out).
+    pub fn with_retry_after(mut self, secs: u32) -> Self {
+        self.retry_after = Some(secs);
+        self
+    }
+
+    /// 507 for a write the data directory's file system has no room for.
+    pub fn insufficient_storage(detail: impl Into<String>) -> Self {
+        Self::client(
+            StatusCode::INSUFFICIENT_STORAGE,
+            "insufficient-storage",
+            "Insufficient storage",
+            detail,
+        )
+    }
+
+    /// A failed file operation: 507 when the file system is full (or over
+    /// quota), else an opaque 500 with `e` logged.
+    pub fn io(e: std::io::Error) -> Self {
+        if is_storage_full(&e) {
+            tracing::warn!(error = %e, "data directory full");
+            Self::insufficient_storage(
+                "the server's storage is full; nothing was stored; retry when space has been freed",
+            )
+            .with_retry_after(60)
+        } else {
+            Self::internal(e)
         }
     }
 
@@ -121,6 +154,7 @@ impl AppError {
             title: "Internal server error",
             detail: None,
             cause: Some(cause.to_string()),
+            retry_after: None,
         }
     }
 
@@ -138,8 +172,12 @@ impl AppError {
             detail: if self.status.is_server_error()
                 && self.status != StatusCode::SERVICE_UNAVAILABLE
                 && self.status != StatusCode::BAD_GATEWAY
+                && self.status != StatusCode::INSUFFICIENT_STORAGE
             {
                 Some("an internal error occurred; it has been logged with this request's x-request-id".into())
+            } else if self.status.is_server_error() {
+                // 502/503 details say what to fix, never where the files are
+                self.detail.as_deref().map(redact_paths)
             } else {
                 self.detail.clone()
             },
@@ -152,8 +190,52 @@ impl IntoResponse for AppError {
         if let Some(cause) = &self.cause {
             tracing::error!(status = self.status.as_u16(), cause = %cause, "request failed");
         }
-        problem_response(self.status, &self.problem())
+        let mut r = problem_response(self.status, &self.problem());
+        if let Some(secs) = self.retry_after {
+            r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(secs));
+        }
+        r
     }
+}
+
+/// Whether `e` says the file system is full or the quota is spent.
+pub fn is_storage_full(e: &std::io::Error) -> bool {
+    e.kind() == std::io::ErrorKind::StorageFull
+        || e.raw_os_error() == Some(rustix::io::Errno::NOSPC.raw_os_error())
+        || e.raw_os_error() == Some(rustix::io::Errno::DQUOT.raw_os_error())
+}
+
+/// `text` with every absolute or relative filesystem path replaced by
+/// `<path>`: server-side detail that may reach a client must not reveal the
+/// server's layout (URLs are kept).
+pub fn redact_paths(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for (i, token) in text.split(' ').enumerate() {
+        if i > 0 {
+            out.push(' ');
+        }
+        let start = token
+            .find(|c: char| !matches!(c, '"' | '\'' | '(' | '[' | '`' | '<'))
+            .unwrap_or(token.len());
+        let (lead, rest) = token.split_at(start);
+        let is_path = (rest.starts_with('/') || rest.starts_with("./") || rest.starts_with("../") || rest.starts_with("~/"))
+            && rest.len() > 1;
+        if is_path {
+            let end = rest
+                .find(|c: char| matches!(c, '"' | '\'' | ')' | ']' | '`' | '>' | ',' | ';'))
+                .unwrap_or(rest.len());
+            let tail = rest[end..].trim_start_matches(':');
+            out.push_str(lead);
+            out.push_str("<path>");
+            out.push_str(tail);
+            if rest[..end].ends_with(':') {
+                out.push(':');
+            }
+        } else {
+            out.push_str(token);
+        }
+    }
+    out
 }
 
 /// Serialises a problem with the right media type.
@@ -167,7 +249,16 @@ pub fn problem_response(status: StatusCode, problem: &Problem) -> Response {
 
 impl From<StoreError> for AppError {
     fn from(e: StoreError) -> Self {
-        AppError::internal(e)
+        match e {
+            StoreError::Io(io) => AppError::io(io),
+            // SQLITE_FULL: the transaction rolled back, nothing was recorded
+            StoreError::Database(ref db) if db.to_string().contains("database or disk is full") => {
+                AppError::io(std::io::Error::from_raw_os_error(
+                    rustix::io::Errno::NOSPC.raw_os_error(),
+                ))
+            }
+            other => AppError::internal(other),
+        }
     }
 }
 
@@ -193,7 +284,10 @@ impl From<ImagingError> for AppError {
                 "Study too large",
                 e.to_string(),
             ),
-            ErrorClass::Io => AppError::internal(e),
+            ErrorClass::Io => match e {
+                ImagingError::Io(io) => AppError::io(io),
+                other => AppError::internal(other),
+            },
         }
     }
 }
@@ -307,4 +401,37 @@ pub async fn problem_for_bare_errors(response: Response) -> Response {
         }
     }
     r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn redaction_removes_paths_and_keeps_urls_and_words() {
+        assert_eq!(
+            redact_paths("cannot load /opt/ort/libonnxruntime.so: no such file"),
+            "cannot load <path>: no such file"
+        );
+        assert_eq!(
+            redact_paths("card \"./models/cta_unet.json\" missing"),
+            "card \"<path>\" missing"
+        );
+        assert_eq!(
+            redact_paths("PACS http://pacs:8042/dicom-web answered 500"),
+            "PACS http://pacs:8042/dicom-web answered 500"
+        );
+        assert_eq!(redact_paths("a / b"), "a / b");
+    }
+
+    #[test]
+    fn a_full_disk_is_507_with_retry_after_and_other_io_errors_stay_opaque() {
+        let full = std::io::Error::from_raw_os_error(rustix::io::Errno::NOSPC.raw_os_error());
+        let r = AppError::io(full).into_response();
+        assert_eq!(r.status(), StatusCode::INSUFFICIENT_STORAGE);
+        assert_eq!(r.headers()[header::RETRY_AFTER], "60");
+        let other = AppError::io(std::io::Error::other("/secret/path broke")).problem();
+        assert_eq!(other.status, 500);
+        assert!(!other.detail.unwrap().contains("/secret"));
+    }
 }

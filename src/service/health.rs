@@ -30,7 +30,8 @@ fn check(name: &str, result: Result<String, String>) -> HealthCheck {
         Err(detail) => HealthCheck {
             name: name.into(),
             ok: false,
-            detail,
+            // the body is public: what failed, not where the files are
+            detail: super::error::redact_paths(&detail),
         },
     }
 }
@@ -61,8 +62,11 @@ fn free_disk(dir: &std::path::Path, min_free: u64) -> Result<String, String> {
     }
 }
 
-/// Readiness: database writable, data directory writable, enough free disk,
-/// segmentation models loaded (ONNX Runtime found, sha256 verified).
+/// Readiness: database writable, data directory writable, segmentation
+/// models loaded (ONNX Runtime found, sha256 verified). Free disk is
+/// reported but does not fail readiness: a full disk is an admission matter
+/// (uploads answer 507), and a replica taken out of its Service could not
+/// serve the DELETEs that free the space.
 #[utoipa::path(
     get,
     path = "/readyz",
@@ -92,7 +96,7 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
         check("disk", disk),
         check("models", models_check(state.models.as_deref())),
     ];
-    let ready = checks.iter().all(|c| c.ok);
+    let ready = checks.iter().all(|c| c.ok || c.name == "disk");
     let status = if ready {
         StatusCode::OK
     } else {

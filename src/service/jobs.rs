@@ -30,8 +30,9 @@ const RETRY_AFTER_SECONDS: &str = "1";
 /// Longest accepted `Idempotency-Key`.
 const MAX_IDEMPOTENCY_KEY: usize = 255;
 /// How often an SSE stream re-reads events when no change notification came
-/// (covers changes made by another process).
-const SSE_POLL: Duration = Duration::from_secs(1);
+/// (covers changes made by another process; this process's changes wake it
+/// at once).
+const SSE_POLL: Duration = Duration::from_secs(5);
 
 /// JSON with object keys sorted at every level: equal bodies hash equally
 /// whatever the client's key order.
@@ -343,12 +344,19 @@ struct EventCursor {
     queue: VecDeque<JobEvent>,
     changes: tokio::sync::broadcast::Receiver<Uuid>,
     done: bool,
+    /// The stream's slot in the event-stream gate, freed when it ends.
+    _permit: super::admission::StreamPermit,
+    /// When the stream ends regardless (`--event-stream-max-ms`); the
+    /// client resumes with `Last-Event-ID`.
+    ends_at: tokio::time::Instant,
 }
 
 /// Stream a job's history and then its changes as Server-Sent Events, ending
 /// after the event that reaches a terminal state. `Last-Event-ID` resumes.
 ///
-/// Events are `progress` (state, stage, progress) and a final `end`.
+/// Events are `progress` (state, stage, progress) and a final `end`. Streams
+/// are capped in number (503 + Retry-After past the cap) and in duration
+/// (the stream closes; reconnect with `Last-Event-ID`).
 #[utoipa::path(
     get,
     path = "/v1/jobs/{id}/events",
@@ -360,6 +368,7 @@ struct EventCursor {
     responses(
         (status = 200, description = "text/event-stream of JobEventBody payloads", content_type = "text/event-stream", body = JobEventBody),
         (status = 404, body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Too many event streams open; retry after Retry-After", body = Problem, content_type = "application/problem+json"),
     )
 )]
 pub async fn job_events(
@@ -376,8 +385,13 @@ pub async fn job_events(
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.trim().parse::<i64>().ok())
         .unwrap_or(0);
+    let permit = state.admission.try_stream()?;
+    let ends_at = tokio::time::Instant::now()
+        + Duration::from_millis(state.config.event_stream_max_ms);
     let changes = state.jobs.subscribe();
     let cursor = EventCursor {
+        _permit: permit,
+        ends_at,
         state,
         id,
         after,
@@ -395,7 +409,7 @@ pub async fn job_events(
                 }
                 return Some((Ok(sse_event(&e)), c));
             }
-            if c.done {
+            if c.done || tokio::time::Instant::now() >= c.ends_at {
                 return None;
             }
             match c.state.store.job_events(c.id, c.after).await {
@@ -425,6 +439,7 @@ pub async fn job_events(
             tokio::select! {
                 _ = wait_for_change => {}
                 _ = tokio::time::sleep(SSE_POLL) => {}
+                _ = tokio::time::sleep_until(c.ends_at) => return None,
                 _ = c.state.shutdown.cancelled() => return None,
             }
         }

@@ -6,6 +6,8 @@
 //! accepting, lets running jobs finish for the grace period, releases the
 //! rest to the queue and closes the database.
 
+pub mod admission;
+pub mod datadir;
 pub mod deliver;
 pub mod dicomweb;
 pub mod dto;
@@ -13,6 +15,8 @@ pub mod error;
 pub mod files;
 pub mod health;
 pub mod jobs;
+pub mod limits;
+mod multipart_guard;
 pub mod openapi;
 pub mod pull;
 pub mod studies;
@@ -54,6 +58,8 @@ pub struct AppState {
     pub models: Option<Arc<SegmentationModels>>,
     /// The configured PACS (`--pacs`).
     pub pacs: Arc<dicomweb::client::PacsRegistry>,
+    /// The decode admission gate and the other per-process resource limits.
+    pub admission: Arc<admission::Admission>,
 }
 
 /// Why the application could not start.
@@ -68,6 +74,9 @@ pub enum BuildError {
     /// The compute pool could not start.
     #[error(transparent)]
     Pool(#[from] crate::jobs::worker::PoolError),
+    /// Another process holds the data directory, or it cannot be locked.
+    #[error(transparent)]
+    DataDir(#[from] datadir::LockError),
     /// The listen address is unavailable.
     #[error("cannot listen on {addr}: {source}")]
     Bind {
@@ -97,6 +106,7 @@ pub struct Application {
     router: Router,
     state: AppState,
     dispatcher: Option<JoinHandle<()>>,
+    lock: datadir::DataDirLock,
 }
 
 impl Application {
@@ -134,6 +144,8 @@ impl Application {
         let pacs = dicomweb::client::PacsRegistry::new(config.pacs_endpoints()?).map_err(|e| {
             crate::config::ConfigError(format!("--pacs: cannot build the HTTP client: {e}"))
         })?;
+        // before anything touches the directory: a second process must not sweep it
+        let lock = datadir::lock(&config.data_dir)?;
         let store = Store::open(&config.data_dir, &config.database_path()).await?;
         sweep_orphans(&store).await?;
         let config = Arc::new(config);
@@ -157,6 +169,7 @@ impl Application {
                 source,
             })?
             .port();
+        let admission = Arc::new(admission::Admission::new(&config));
         let state = AppState {
             store,
             jobs,
@@ -165,6 +178,7 @@ impl Application {
             shutdown: CancellationToken::new(),
             models,
             pacs: Arc::new(pacs),
+            admission,
         };
         let router = router(state.clone());
         // deliveries of succeeded jobs to their PACS; stops with the server
@@ -176,6 +190,7 @@ impl Application {
             router,
             state,
             dispatcher,
+            lock,
         })
     }
 
@@ -206,9 +221,13 @@ impl Application {
             }
         });
         let serve_token = token.clone();
-        let served = axum::serve(self.listener, self.router)
-            .with_graceful_shutdown(async move { serve_token.cancelled().await })
-            .await;
+        let served = limits::serve(
+            self.listener,
+            self.router,
+            limits::ConnectionLimits::of(&self.state.config),
+            serve_token,
+        )
+        .await;
         tracing::info!("stopped accepting requests; stopping workers");
         self.state
             .jobs
@@ -218,6 +237,8 @@ impl Application {
             let _ = d.await;
         }
         self.state.store.close().await;
+        // only now may another process take the directory
+        drop(self.lock);
         tracing::info!("shutdown complete");
         served
     }
@@ -325,13 +346,23 @@ async fn observe_http(
     request: Request,
     next: Next,
 ) -> Response {
-    let method = request.method().as_str().to_owned();
+    // a client may invent any method name: the label set stays bounded
+    let method: &'static str = match request.method().as_str() {
+        "GET" => "GET",
+        "HEAD" => "HEAD",
+        "POST" => "POST",
+        "PUT" => "PUT",
+        "PATCH" => "PATCH",
+        "DELETE" => "DELETE",
+        "OPTIONS" => "OPTIONS",
+        _ => "other",
+    };
     let route = request
         .extensions()
         .get::<MatchedPath>()
         .map_or_else(|| "unmatched".to_owned(), |p| p.as_str().to_owned());
     let response = next.run(request).await;
-    metrics.observe_http(&method, &route, response.status().as_u16());
+    metrics.observe_http(method, &route, response.status().as_u16());
     response
 }
 
@@ -342,11 +373,16 @@ pub fn router(state: AppState) -> Router {
     let (api, doc) = openapi::api_router(upload_limit).split_for_parts();
     let metrics = Arc::clone(&state.metrics);
     let json_limit = state.config.max_json_bytes;
+    let request_limits = limits::RequestLimits::of(&state.config);
     Router::new()
         .merge(api)
         .merge(utoipa_swagger_ui::SwaggerUi::new("/docs").url("/openapi.json", doc))
         .with_state(state)
         .layer(DefaultBodyLimit::max(json_limit))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+            limits::panic_response,
+        ))
+        .layer(middleware::from_fn_with_state(request_limits, limits::enforce))
         .layer(middleware::from_fn_with_state(metrics, observe_http))
         .layer(middleware::map_response(error::problem_for_bare_errors))
         .layer(PropagateRequestIdLayer::new(request_id.clone()))

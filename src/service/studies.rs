@@ -77,6 +77,9 @@ async fn receive(
     staging: &FsPath,
     max_files: usize,
 ) -> Result<UploadParts, AppError> {
+    // the text fields may come once each; a flood of tiny parts is refused early
+    let max_parts = max_files + 2;
+    let mut seen_parts = 0usize;
     let mut parts = UploadParts {
         files: Vec::new(),
         bytes: 0,
@@ -86,6 +89,15 @@ async fn receive(
     };
     let mut all = Sha256::new();
     while let Some(mut field) = multipart.next_field().await? {
+        seen_parts += 1;
+        if seen_parts > max_parts {
+            return Err(AppError::client(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "too-many-parts",
+                "Too many parts",
+                format!("an upload may carry at most {max_parts} parts (files and fields)"),
+            ));
+        }
         let name = field.name().unwrap_or_default().to_owned();
         match name.as_str() {
             "file" => {
@@ -99,12 +111,12 @@ async fn receive(
                         ),
                     ));
                 }
-                let mut staged = StagedFile::create(staging).map_err(AppError::internal)?;
+                let mut staged = StagedFile::create(staging).map_err(AppError::io)?;
                 while let Some(chunk) = field.chunk().await? {
                     all.update(&chunk);
-                    staged.write(&chunk).await.map_err(AppError::internal)?;
+                    staged.write(&chunk).await.map_err(AppError::io)?;
                 }
-                let (path, digest) = staged.finish().await.map_err(AppError::internal)?;
+                let (path, digest) = staged.finish().await.map_err(AppError::io)?;
                 parts.bytes += digest.bytes;
                 parts.files.push(path);
             }
@@ -151,9 +163,9 @@ fn decode(
     imaging::write_nifti_gz(&volume_path, &loaded.volume)?;
     if let Some(source) = &loaded.dicom_source {
         // results are written back as DICOM into this patient's study
-        source.write_into(staging).map_err(AppError::internal)?;
+        source.write_into(staging).map_err(AppError::io)?;
     }
-    let (volume_bytes, volume_sha256) = sha256_file(&volume_path).map_err(AppError::internal)?;
+    let (volume_bytes, volume_sha256) = sha256_file(&volume_path).map_err(AppError::io)?;
     Ok(Decoded {
         format: loaded.format,
         geometry: loaded.volume.geometry,
@@ -220,19 +232,43 @@ pub async fn upload_study(
             })?;
         return super::pull::pull_study(state, body).await;
     }
+    let layout = state.store.layout().clone();
+    {
+        // refused before a byte is read when the declared length cannot fit
+        let declared = request
+            .headers()
+            .get(header::CONTENT_LENGTH)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.parse::<u64>().ok());
+        let (root, reserve) = (layout.root().to_path_buf(), state.config.disk_reserve_bytes);
+        tokio::task::spawn_blocking(move || {
+            super::admission::check_space(&root, declared, reserve)
+        })
+        .await
+        .map_err(AppError::internal)??;
+    }
+    let max_header = state.config.max_part_header_bytes;
+    let (request, header_cap_hit) = super::multipart_guard::guard(request, max_header);
     let mut multipart = {
         use axum::extract::FromRequest;
         Multipart::from_request(request, &state).await?
     };
     let id = Uuid::now_v7();
-    let layout = state.store.layout().clone();
     let staging = layout.tmp_dir().join(format!("study-{id}"));
     tokio::fs::create_dir_all(&staging)
         .await
-        .map_err(AppError::internal)?;
+        .map_err(AppError::io)?;
     let mut cleanup = RemoveOnDrop(Some(staging.clone()));
 
-    let parts = receive(&mut multipart, &staging, state.config.max_upload_files).await?;
+    let parts = receive(&mut multipart, &staging, state.config.max_upload_files)
+        .await
+        .map_err(|e| {
+            if header_cap_hit.load(std::sync::atomic::Ordering::Relaxed) {
+                super::multipart_guard::header_too_large(max_header)
+            } else {
+                e
+            }
+        })?;
     let modality_text = parts
         .modality
         .as_deref()
@@ -257,8 +293,7 @@ pub async fn upload_study(
             let mut inputs = Vec::with_capacity(parts.files.len());
             for (i, temp) in parts.files.into_iter().enumerate() {
                 let dest = staging.join(format!("input-{i:04}"));
-                temp.persist(&dest)
-                    .map_err(|e| AppError::internal(e.error))?;
+                temp.persist(&dest).map_err(|e| AppError::io(e.error))?;
                 inputs.push(dest);
             }
             Ok(inputs)
@@ -318,8 +353,17 @@ pub(crate) struct Ingest {
 /// staged inputs with every configured limit, writes the canonical volume,
 /// moves the staging directory into place and records the study in one
 /// transaction. A failure leaves no file and no row.
+///
+/// The decode passes the admission gate first: a request (upload, STOW-RS)
+/// is refused with 503 + Retry-After when every slot is taken; a background
+/// PACS pull (`import_attempts` set) waits for a slot instead.
 pub(crate) async fn ingest_staged(state: &AppState, job: Ingest) -> Result<StudyRecord, AppError> {
     let mut cleanup = RemoveOnDrop(Some(job.staging.clone()));
+    let permit = if job.import_attempts.is_some() {
+        state.admission.wait_decode().await
+    } else {
+        state.admission.try_decode()?
+    };
     let options = LoadOptions {
         max_voxels: state.config.max_voxels,
         max_decompressed_bytes: state.config.max_decompressed_bytes,
@@ -333,8 +377,10 @@ pub(crate) async fn ingest_staged(state: &AppState, job: Ingest) -> Result<Study
         let inputs = job.inputs.clone();
         let modality = job.modality;
         tokio::task::spawn_blocking(move || -> Result<Decoded, AppError> {
+            // held while the decode's memory is, even if the request is dropped
+            let _permit = permit;
             let decoded = decode(&staging, &inputs, modality, &options)?;
-            fsync_dir(&staging).map_err(AppError::internal)?;
+            fsync_dir(&staging).map_err(AppError::io)?;
             Ok(decoded)
         })
         .await
@@ -351,7 +397,7 @@ pub(crate) async fn ingest_staged(state: &AppState, job: Ingest) -> Result<Study
         })
         .await
         .map_err(AppError::internal)?
-        .map_err(AppError::internal)?;
+        .map_err(AppError::io)?;
     }
     cleanup.retarget(final_dir);
 

@@ -69,14 +69,19 @@ fn metadata(obj: &DefaultDicomObject, keep_identity: bool) -> StudyMetadata {
 }
 
 /// Parses every file, keeps the images, picks the series and builds its volume.
+///
+/// `budget` is the study's running byte budget (the files' own bytes are
+/// already charged to it); a deflated data set's inflated bytes are charged
+/// too, so many small deflated parts cannot each inflate to the whole limit.
 pub(crate) fn load_files(
     files: Vec<(usize, Vec<u8>)>,
     options: &LoadOptions,
+    budget: &mut ByteBudget,
 ) -> Result<LoadedStudy, ImagingError> {
     let mut images: BTreeMap<String, Vec<Instance>> = BTreeMap::new();
     let mut non_images = 0usize;
     for (input, bytes) in files {
-        let object = parse::parse_file(&bytes, input, options.max_decompressed_bytes)?;
+        let object = parse::parse_file_within(&bytes, input, budget)?;
         drop(bytes);
         if object.get(tags::PIXEL_DATA).is_none() {
             // DICOMDIR, structured reports, presentation states …
@@ -274,7 +279,7 @@ pub fn load_dicom_bytes(
             ))
         })
         .collect::<Result<Vec<_>, ImagingError>>()?;
-    load_files(owned, options)
+    load_files(owned, options, &mut budget)
 }
 
 /// Loads a study from a zip of DICOM files held in memory.
@@ -301,5 +306,6 @@ pub(crate) fn load_zip<R: std::io::Read + std::io::Seek>(
     load_files(
         members.into_iter().map(|m| (m.entry, m.bytes)).collect(),
         options,
+        budget,
     )
 }

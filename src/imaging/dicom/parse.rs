@@ -8,6 +8,7 @@ use dicom_object::{DefaultDicomObject, OpenFileOptions};
 use dicom_transfer_syntax_registry::TransferSyntaxRegistry;
 
 use super::scan;
+use crate::imaging::budget::ByteBudget;
 use crate::imaging::error::ImagingError;
 use crate::imaging::study::panic_text;
 
@@ -31,12 +32,32 @@ pub(crate) fn parse_file(
     input: usize,
     max_inflated: u64,
 ) -> Result<DefaultDicomObject, ImagingError> {
-    let layout = scan::check_file(bytes, max_inflated).map_err(|e| match e {
+    parse_file_within(bytes, input, &mut ByteBudget::new(max_inflated))
+}
+
+/// As [`parse_file`], charging a deflated data set's inflated bytes to
+/// `budget` (a study's running budget) and inflating no further than it has left.
+///
+/// # Errors
+/// As [`parse_file`]; [`ImagingError::TooLarge`] when the inflated data set
+/// does not fit what remains of `budget`.
+pub(crate) fn parse_file_within(
+    bytes: &[u8],
+    input: usize,
+    budget: &mut ByteBudget,
+) -> Result<DefaultDicomObject, ImagingError> {
+    let layout = scan::check_file(bytes, budget.remaining()).map_err(|e| match e {
         ImagingError::Invalid { detail } => {
             ImagingError::invalid(format!("DICOM input #{input}: {detail}"))
         }
         other => other,
     })?;
+    if layout.transfer_syntax == scan::DEFLATED_EXPLICIT_VR_LE {
+        budget.charge(
+            layout.dataset_bytes,
+            &format!("the inflated data set of DICOM input #{input}"),
+        )?;
+    }
     match TransferSyntaxRegistry.get(&layout.transfer_syntax) {
         Some(ts) if ts.can_decode_dataset() => {}
         _ => {
