@@ -18,6 +18,10 @@ impl ByteBudget {
         ByteBudget { limit, used: 0 }
     }
 
+    pub(crate) fn limit(&self) -> u64 {
+        self.limit
+    }
+
     pub(crate) fn remaining(&self) -> u64 {
         self.limit - self.used
     }

@@ -50,6 +50,10 @@ pub(crate) fn parse_file_within(
         ImagingError::Invalid { detail } => {
             ImagingError::invalid(format!("DICOM input #{input}: {detail}"))
         }
+        ImagingError::TooLarge { .. } => ImagingError::too_large(format!(
+            "the inflated data set of DICOM input #{input} takes the study past the limit of {} bytes read",
+            budget.limit()
+        )),
         other => other,
     })?;
     if layout.transfer_syntax == scan::DEFLATED_EXPLICIT_VR_LE {
