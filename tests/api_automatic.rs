@@ -150,13 +150,10 @@ async fn automatic_job_is_refused_with_503_when_the_models_cannot_load() {
         .await;
     assert_eq!(r.status().as_u16(), 503);
     let problem: Value = r.json().await.unwrap();
-    assert!(
-        problem["detail"]
-            .as_str()
-            .unwrap()
-            .contains("/nonexistent/libonnxruntime.so"),
-        "{problem}"
-    );
+    let detail = problem["detail"].as_str().unwrap();
+    assert!(detail.contains("not loaded"), "{problem}");
+    // the body is public: it says what is missing, not where the server's files are
+    assert!(!detail.contains("/nonexistent"), "{problem}");
     // the methods that need no models still run
     let job = app.submit_ok(&scanner_job(&cta, &spect)).await;
     app.wait_for_state(&job, "succeeded").await;
