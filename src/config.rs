@@ -148,6 +148,11 @@ pub struct Config {
     #[arg(long, env = "CARDIOFUSE_JOB_DEADLINE_MS", default_value_t = 3_600_000)]
     pub job_deadline_ms: u64,
 
+    /// How often staged uploads and row-less study directories older than
+    /// `--request-timeout-ms` plus this interval are removed, ms.
+    #[arg(long, env = "CARDIOFUSE_ORPHAN_SWEEP_INTERVAL_MS", default_value_t = 600_000)]
+    pub orphan_sweep_interval_ms: u64,
+
     /// Server-sent event streams open at once; more are 503.
     #[arg(long, env = "CARDIOFUSE_MAX_EVENT_STREAMS", default_value_t = 64)]
     pub max_event_streams: usize,
@@ -306,6 +311,7 @@ impl Config {
             ("--shutdown-drain-ms", self.shutdown_drain_ms),
             ("--job-deadline-ms", self.job_deadline_ms),
             ("--event-stream-max-ms", self.event_stream_max_ms),
+            ("--orphan-sweep-interval-ms", self.orphan_sweep_interval_ms),
         ] {
             if v == 0 {
                 return Err(ConfigError(format!("{flag} must be positive")));

@@ -20,6 +20,7 @@ mod multipart_guard;
 pub mod openapi;
 pub mod pull;
 pub mod studies;
+pub mod sweeper;
 
 use crate::config::Config;
 use crate::jobs::{JobRunner, JobSystem, PipelineRunner};
@@ -183,6 +184,10 @@ impl Application {
         let router = router(state.clone());
         // deliveries of succeeded jobs to their PACS; stops with the server
         tokio::spawn(deliver::run_deliveries(state.clone()));
+        tokio::spawn(sweeper::run(
+            state.clone(),
+            Duration::from_millis(state.config.orphan_sweep_interval_ms),
+        ));
         tracing::info!(port, data_dir = %state.config.data_dir.display(), "cardiofuse built");
         Ok(Application {
             listener,
