@@ -100,11 +100,19 @@ pub struct Config {
     /// A connection must deliver a whole request head within this time, ms; hyper
     /// starts the same timer when a kept-alive connection waits for its next
     /// request, so it is also the idle timeout (slowloris clients are closed).
-    #[arg(long, env = "CARDIOFUSE_HEADER_READ_TIMEOUT_MS", default_value_t = 10_000)]
+    #[arg(
+        long,
+        env = "CARDIOFUSE_HEADER_READ_TIMEOUT_MS",
+        default_value_t = 10_000
+    )]
     pub header_read_timeout_ms: u64,
 
     /// Longest time one request (body upload and handler) may take, ms; then 408.
-    #[arg(long, env = "CARDIOFUSE_REQUEST_TIMEOUT_MS", default_value_t = 1_800_000)]
+    #[arg(
+        long,
+        env = "CARDIOFUSE_REQUEST_TIMEOUT_MS",
+        default_value_t = 1_800_000
+    )]
     pub request_timeout_ms: u64,
 
     /// Slowest accepted request body, bytes per second averaged over each
@@ -150,7 +158,11 @@ pub struct Config {
 
     /// How often staged uploads and row-less study directories older than
     /// `--request-timeout-ms` plus this interval are removed, ms.
-    #[arg(long, env = "CARDIOFUSE_ORPHAN_SWEEP_INTERVAL_MS", default_value_t = 600_000)]
+    #[arg(
+        long,
+        env = "CARDIOFUSE_ORPHAN_SWEEP_INTERVAL_MS",
+        default_value_t = 600_000
+    )]
     pub orphan_sweep_interval_ms: u64,
 
     /// Server-sent event streams open at once; more are 503.
@@ -158,7 +170,11 @@ pub struct Config {
     pub max_event_streams: usize,
 
     /// Longest life of one server-sent event stream, ms; the client reconnects.
-    #[arg(long, env = "CARDIOFUSE_EVENT_STREAM_MAX_MS", default_value_t = 600_000)]
+    #[arg(
+        long,
+        env = "CARDIOFUSE_EVENT_STREAM_MAX_MS",
+        default_value_t = 600_000
+    )]
     pub event_stream_max_ms: u64,
 
     /// ONNX Runtime library (`libonnxruntime.so`) for the segmentation U-Nets;

@@ -153,7 +153,9 @@ async fn stow_of_only_bad_parts_is_409_and_stores_nothing() {
     assert_eq!(list["items"], serde_json::json!([]));
     let left: Vec<_> = files_under(&app.data_dir)
         .into_iter()
-        .filter(|p| !p.to_string_lossy().contains("cardiofuse.db") && p.as_os_str() != "cardiofuse.lock")
+        .filter(|p| {
+            !p.to_string_lossy().contains("cardiofuse.db") && p.as_os_str() != "cardiofuse.lock"
+        })
         .collect();
     assert!(left.is_empty(), "{left:?}");
     app.stop().await;

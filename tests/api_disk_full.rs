@@ -97,8 +97,14 @@ async fn a_full_disk_is_507_with_nothing_half_written_and_recovers_when_space_re
         break;
     }
     let problem = refused.expect("the 12 MiB file system never filled");
-    assert_eq!(problem["type"], "urn:cardiofuse:problem:insufficient-storage");
-    assert!(problem["detail"].as_str().unwrap().contains("storage"), "{problem}");
+    assert_eq!(
+        problem["type"],
+        "urn:cardiofuse:problem:insufficient-storage"
+    );
+    assert!(
+        problem["detail"].as_str().unwrap().contains("storage"),
+        "{problem}"
+    );
     assert!(!stored.is_empty(), "not even one upload fitted");
     eprintln!(
         "disk-full drill: {} uploads stored on 12 MiB, then 507: {}",

@@ -228,7 +228,10 @@ async fn a_part_header_block_past_the_cap_is_400_and_leaves_nothing() {
     // the same body with a short header passes the guard (and fails later, as junk)
     let body = multipart_body(&[("modality", "", b"CT"), ("file", "X-Pad: a\r\n", b"data")]);
     let (status, p) = post_multipart(&app, body).await;
-    assert_ne!(p["type"], "urn:cardiofuse:problem:part-header-too-large", "{status} {p}");
+    assert_ne!(
+        p["type"], "urn:cardiofuse:problem:part-header-too-large",
+        "{status} {p}"
+    );
     assert!(files_under(&dir.path().join("tmp")).is_empty());
     app.stop().await;
 }

@@ -17,7 +17,9 @@ fn assert_problem(r: &reqwest::Response, status: u16) {
 fn stored_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
     files_under(dir)
         .into_iter()
-        .filter(|p| !p.to_string_lossy().starts_with("cardiofuse.db") && p.as_os_str() != "cardiofuse.lock")
+        .filter(|p| {
+            !p.to_string_lossy().starts_with("cardiofuse.db") && p.as_os_str() != "cardiofuse.lock"
+        })
         .collect()
 }
 

@@ -229,7 +229,9 @@ async fn wait_study(app: &TestApp, id: &str) -> Value {
 fn stored_files(dir: &Path) -> Vec<PathBuf> {
     files_under(dir)
         .into_iter()
-        .filter(|p| !p.to_string_lossy().contains("cardiofuse.db") && p.as_os_str() != "cardiofuse.lock")
+        .filter(|p| {
+            !p.to_string_lossy().contains("cardiofuse.db") && p.as_os_str() != "cardiofuse.lock"
+        })
         .collect()
 }
 

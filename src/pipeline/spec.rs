@@ -784,10 +784,12 @@ mod tests {
             assert!(msg.contains(key), "{key}: {msg}");
         }
         let mut o = options("ffd");
-        o.params.insert("levels".into(), json!([4, MAX_LATTICE + 1]));
+        o.params
+            .insert("levels".into(), json!([4, MAX_LATTICE + 1]));
         assert!(refused(o).contains("levels"));
         let mut o = options("ffd");
-        o.params.insert("levels".into(), json!(vec![4; MAX_LEVELS + 1]));
+        o.params
+            .insert("levels".into(), json!(vec![4; MAX_LEVELS + 1]));
         assert!(refused(o).contains("levels"));
         for n in [0, MAX_TARGET_POINTS + 1] {
             let mut o = options("bcpd++");

@@ -192,7 +192,8 @@ impl IntoResponse for AppError {
         }
         let mut r = problem_response(self.status, &self.problem());
         if let Some(secs) = self.retry_after {
-            r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(secs));
+            r.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(secs));
         }
         r
     }
@@ -218,7 +219,10 @@ pub fn redact_paths(text: &str) -> String {
             .find(|c: char| !matches!(c, '"' | '\'' | '(' | '[' | '`' | '<'))
             .unwrap_or(token.len());
         let (lead, rest) = token.split_at(start);
-        let is_path = (rest.starts_with('/') || rest.starts_with("./") || rest.starts_with("../") || rest.starts_with("~/"))
+        let is_path = (rest.starts_with('/')
+            || rest.starts_with("./")
+            || rest.starts_with("../")
+            || rest.starts_with("~/"))
             && rest.len() > 1;
         if is_path {
             let end = rest

@@ -386,8 +386,8 @@ pub async fn job_events(
         .and_then(|v| v.trim().parse::<i64>().ok())
         .unwrap_or(0);
     let permit = state.admission.try_stream()?;
-    let ends_at = tokio::time::Instant::now()
-        + Duration::from_millis(state.config.event_stream_max_ms);
+    let ends_at =
+        tokio::time::Instant::now() + Duration::from_millis(state.config.event_stream_max_ms);
     let changes = state.jobs.subscribe();
     let cursor = EventCursor {
         _permit: permit,

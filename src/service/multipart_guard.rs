@@ -178,7 +178,9 @@ mod tests {
         let mut b = b"--XYZ\r\nContent-Disposition: form-data; name=\"file\"".to_vec();
         b.extend(std::iter::repeat_n(b'a', header_len));
         b.extend_from_slice(b"\r\n\r\npayload with --XY in it\r\n--XYZ\r\n");
-        b.extend_from_slice(b"Content-Disposition: form-data; name=\"modality\"\r\n\r\nCT\r\n--XYZ--\r\nepilogue");
+        b.extend_from_slice(
+            b"Content-Disposition: form-data; name=\"modality\"\r\n\r\nCT\r\n--XYZ--\r\nepilogue",
+        );
         b
     }
 

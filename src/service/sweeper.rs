@@ -91,10 +91,9 @@ pub async fn run(state: AppState, interval: Duration) {
             }
         };
         let layout = state.store.layout().clone();
-        let swept = tokio::task::spawn_blocking(move || {
-            sweep(&layout, &known, min_age, SystemTime::now())
-        })
-        .await;
+        let swept =
+            tokio::task::spawn_blocking(move || sweep(&layout, &known, min_age, SystemTime::now()))
+                .await;
         match swept {
             Ok(Ok(s)) if s != Swept::default() => {
                 tracing::warn!(staged = s.staged, studies = s.studies, "removed orphans")
@@ -125,7 +124,10 @@ mod tests {
         let age = Duration::from_secs(60);
         // just written: nothing is old enough
         let now = SystemTime::now();
-        assert_eq!(sweep(&layout, &[recorded], age, now).unwrap(), Swept::default());
+        assert_eq!(
+            sweep(&layout, &[recorded], age, now).unwrap(),
+            Swept::default()
+        );
         // an hour later: the staged upload and the row-less study go, the recorded one stays
         let later = now + Duration::from_secs(3600);
         assert_eq!(
