@@ -6,6 +6,7 @@
 //! its own binary, so the peak (VmHWM) is this drill's alone.
 
 mod common;
+mod imaging_support;
 
 use common::*;
 use std::io::Write;
@@ -47,28 +48,14 @@ fn nifti_declaring(dims: [i16; 3], tail: usize) -> Vec<u8> {
     gzip(&header)
 }
 
-/// A Part 10 file in the deflated transfer syntax whose data set is one OB
-/// element of `value` zero bytes.
-fn deflated_dicom(value: u32) -> Vec<u8> {
-    let ts = b"1.2.840.10008.1.2.1.99\0";
-    let mut f = vec![0u8; 128];
-    f.extend_from_slice(b"DICM");
-    f.extend_from_slice(&[0x02, 0x00, 0x10, 0x00, b'U', b'I']);
-    f.extend_from_slice(&(ts.len() as u16).to_le_bytes());
-    f.extend_from_slice(ts);
-    let mut e = flate2::write::DeflateEncoder::new(Vec::new(), flate2::Compression::fast());
-    e.write_all(&[0x09, 0x00, 0x10, 0x10, b'O', b'B', 0, 0])
-        .unwrap();
-    e.write_all(&value.to_le_bytes()).unwrap();
-    let zeros = vec![0u8; 1 << 20];
-    let mut left = value as usize;
-    while left > 0 {
-        let n = left.min(zeros.len());
-        e.write_all(&zeros[..n]).unwrap();
-        left -= n;
-    }
-    f.extend_from_slice(&e.finish().unwrap());
-    f
+/// A valid CT slice of `side`² zero pixels (2 bytes each) in the deflated
+/// transfer syntax: a few hundred kilobytes that inflate to `2 × side²` bytes.
+fn deflated_dicom(side: u16, z: f64) -> Vec<u8> {
+    let mut s = imaging_support::fixture::CtSlice::at(z, "2.25.4242");
+    s.rows = side;
+    s.cols = side;
+    s.pixels = vec![0; side as usize * side as usize];
+    s.bytes_in("1.2.840.10008.1.2.1.99")
 }
 
 /// A zip holding one member of `bytes` zeros.
@@ -108,10 +95,12 @@ async fn hostile_uploads_in_parallel_stay_within_the_decode_budget() {
             "nifti-13M-voxels",
             vec![nifti_declaring([240, 240, 240], 1 << 20)],
         ));
-        // each part alone fits the limit; three together are 3 × 40 MB inflated
+        // each part alone fits the limit; three together inflate to 3 × 32 MiB
         uploads.push((
             "dicom-deflate-x3",
-            (0..3).map(|_| deflated_dicom(40 << 20)).collect(),
+            (0..3)
+                .map(|k| deflated_dicom(4096, 2.0 * k as f64))
+                .collect(),
         ));
         uploads.push(("zip-256MiB", vec![zip_bomb(256 << 20)]));
     }
@@ -172,6 +161,44 @@ async fn hostile_uploads_in_parallel_stay_within_the_decode_budget() {
         grown < budget,
         "peak RSS grew by {grown} bytes, over the {budget}-byte budget"
     );
+    // one of each alone (the gate free): each is refused as too large by its own limit
+    for (kind, files) in [
+        (
+            "nifti-2GiB-declared",
+            vec![nifti_declaring([2047, 2047, 64], 1 << 20)],
+        ),
+        (
+            "dicom-deflate-x3",
+            (0..3)
+                .map(|k| deflated_dicom(4096, 2.0 * k as f64))
+                .collect(),
+        ),
+        ("zip-256MiB", vec![zip_bomb(256 << 20)]),
+    ] {
+        let mut form = reqwest::multipart::Form::new().text("modality", "CT");
+        for (i, f) in files.into_iter().enumerate() {
+            form = form.part(
+                "file",
+                reqwest::multipart::Part::bytes(f).file_name(format!("f{i}")),
+            );
+        }
+        let r = app
+            .client
+            .post(app.url("/v1/studies"))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap();
+        let status = r.status().as_u16();
+        let body: serde_json::Value = r.json().await.unwrap();
+        assert_eq!(status, 413, "{kind}: {body}");
+    }
+    let (peak, _) = rss();
+    eprintln!(
+        "memory drill: after one of each alone, peak {} MiB",
+        peak >> 20
+    );
+    assert!(peak.saturating_sub(rss_before) < budget);
     let (_, list) = app.get_json("/v1/studies").await;
     assert_eq!(list["items"].as_array().unwrap().len(), 0);
     app.stop().await;
