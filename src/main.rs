@@ -17,6 +17,8 @@ struct Cli {
     command: Command,
 }
 
+// parsed once at start-up: the size of the `serve` settings does not matter
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run the HTTP service.

@@ -226,7 +226,7 @@ pub fn redact_paths(text: &str) -> String {
             && rest.len() > 1;
         if is_path {
             let end = rest
-                .find(|c: char| matches!(c, '"' | '\'' | ')' | ']' | '`' | '>' | ',' | ';'))
+                .find(['"', '\'', ')', ']', '`', '>', ',', ';'])
                 .unwrap_or(rest.len());
             let tail = rest[end..].trim_start_matches(':');
             out.push_str(lead);
