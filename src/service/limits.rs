@@ -343,6 +343,37 @@ mod tests {
         assert_eq!(p["status"], 503);
     }
 
+    #[tokio::test]
+    async fn a_handler_panic_becomes_an_opaque_500_problem() {
+        use tower::ServiceExt;
+        let app = Router::new()
+            .route(
+                "/boom",
+                axum::routing::get(|| async {
+                    if std::hint::black_box(true) {
+                        panic!("secret detail from /srv/cardiofuse");
+                    }
+                    "unreachable"
+                }),
+            )
+            .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+                panic_response,
+            ));
+        let request = axum::http::Request::builder()
+            .uri("/boom")
+            .body(Body::empty())
+            .unwrap();
+        let r = app.oneshot(request).await.unwrap();
+        assert_eq!(r.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(
+            r.headers()[header::CONTENT_TYPE],
+            "application/problem+json"
+        );
+        let body = axum::body::to_bytes(r.into_body(), 1 << 16).await.unwrap();
+        let text = String::from_utf8_lossy(&body);
+        assert!(!text.contains("secret") && !text.contains("/srv"), "{text}");
+    }
+
     #[test]
     fn the_body_rate_is_the_configured_rate_times_the_window() {
         let mut c = Config::with_data_dir("d", "127.0.0.1:0".parse().unwrap());
