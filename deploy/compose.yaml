@@ -1,4 +1,8 @@
 # docker compose -f deploy/compose.yaml up --build
+# Make a token (printed once), then send it as `Authorization: Bearer <token>`:
+#   docker compose -f deploy/compose.yaml exec cardiofuse \
+#     cardiofuse tokens create --tenant cardiology --role submitter
+# (docs/security.md; for OIDC set CARDIOFUSE_AUTH=oidc and CARDIOFUSE_OIDC_*)
 services:
   cardiofuse:
     build:
@@ -10,6 +14,8 @@ services:
     environment:
       CARDIOFUSE_BIND: 0.0.0.0:8080
       CARDIOFUSE_DATA_DIR: /data
+      # binding beyond loopback needs authentication (`none` refuses to start)
+      CARDIOFUSE_AUTH: static
       CARDIOFUSE_LOG_FORMAT: json
       CARDIOFUSE_MAX_CONCURRENT_JOBS: "1"
       CARDIOFUSE_SHUTDOWN_GRACE_MS: "20000"

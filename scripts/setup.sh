@@ -38,3 +38,13 @@ if ! { [ -x /usr/sbin/Orthanc ] && [ -e /usr/share/orthanc/plugins/libOrthancDic
     echo "setup.sh: not root or no apt-get: install orthanc and orthanc-dicomweb for the PACS tests" >&2
   fi
 fi
+
+# OIDC tests (tests/auth_oidc.rs) run a real mock OpenID provider on loopback
+# (npm oauth2-mock-server, pinned in tests/oidc/package-lock.json); without
+# node/npm that test prints why it skipped.
+if command -v npm >/dev/null 2>&1; then
+  [ -d tests/oidc/node_modules/oauth2-mock-server ] \
+    || npm ci --prefix tests/oidc --no-audit --no-fund --loglevel=error
+else
+  echo "setup.sh: npm not found: install nodejs/npm for the OIDC provider test" >&2
+fi

@@ -131,6 +131,10 @@ pub struct Config {
     /// [retries=N]` (repeatable; `;`-separated in the environment; docs/pacs.md).
     #[arg(long = "pacs", env = "CARDIOFUSE_PACS", value_delimiter = ';')]
     pub pacs: Vec<String>,
+
+    /// Authentication, tenants, the audit trail and raw-input retention (docs/security.md).
+    #[command(flatten)]
+    pub auth: crate::auth::AuthSettings,
 }
 
 /// A setting combination that cannot work; the message names the flags.
@@ -233,6 +237,7 @@ impl Config {
             return Err(ConfigError("--max-upload-files must be at least 1".into()));
         }
         self.pacs_endpoints()?;
+        self.auth.validate(self.bind).map_err(ConfigError)?;
         Ok(())
     }
 }
@@ -258,6 +263,20 @@ mod tests {
         assert_eq!(cfg.retry_backoff(2), Duration::from_millis(200));
         assert_eq!(cfg.retry_backoff(3), Duration::from_millis(350));
         assert_eq!(cfg.retry_backoff(60), Duration::from_millis(350));
+    }
+
+    #[test]
+    fn no_auth_off_loopback_refuses_to_start_unless_insecure() {
+        let mut cfg = Config::with_data_dir("d", "0.0.0.0:8080".parse().unwrap());
+        let e = cfg.validate().unwrap_err();
+        assert!(e.0.contains("--insecure-allow-no-auth"), "{e}");
+        cfg.auth.insecure_allow_no_auth = true;
+        cfg.validate().unwrap();
+        cfg.auth.insecure_allow_no_auth = false;
+        cfg.auth.mode = crate::auth::AuthMode::Static;
+        cfg.validate().unwrap();
+        cfg.auth.mode = crate::auth::AuthMode::Oidc;
+        assert!(cfg.validate().is_err(), "oidc needs issuer and audience");
     }
 
     #[test]

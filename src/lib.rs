@@ -4,6 +4,7 @@
 //! imports axum, sqlx or tokio. The HTTP service is layered on top of it.
 #![warn(missing_docs)]
 
+pub mod auth;
 pub mod cancel;
 pub mod config;
 pub mod evaluation;

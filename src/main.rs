@@ -46,6 +46,18 @@ enum Command {
         #[command(subcommand)]
         what: cardiofuse::segmentation::cli::SegmentationCommand,
     },
+    /// Static API tokens for `serve --auth static`: create, list, revoke.
+    Tokens {
+        /// What to do.
+        #[command(subcommand)]
+        what: cardiofuse::auth::cli::TokensCommand,
+    },
+    /// The audit trail: `audit verify` checks its hash chain.
+    Audit {
+        /// What to do.
+        #[command(subcommand)]
+        what: cardiofuse::auth::cli::AuditCommand,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -64,6 +76,8 @@ fn main() -> anyhow::Result<()> {
         Command::Landmarks(args) => cardiofuse::landmarks::cli::run(args),
         Command::Eval(args) => cardiofuse::evaluation::cli::run(*args),
         Command::Segmentation { what } => cardiofuse::segmentation::cli::run(&what),
+        Command::Tokens { what } => cardiofuse::auth::cli::run_tokens(what),
+        Command::Audit { what } => cardiofuse::auth::cli::run_audit(what),
     }
 }
 

@@ -39,6 +39,17 @@ spec:
               value: "0.0.0.0:8080"
             - name: CARDIOFUSE_DATA_DIR
               value: /data
+            # binding beyond loopback needs authentication (docs/security.md):
+            # static tokens (`kubectl exec deploy/cardiofuse -- cardiofuse tokens
+            # create --tenant T --role R`), or oidc with the issuer and audience
+            - name: CARDIOFUSE_AUTH
+              value: static
+            # - name: CARDIOFUSE_AUTH
+            #   value: oidc
+            # - name: CARDIOFUSE_OIDC_ISSUER
+            #   value: https://idp.example/realms/hospital
+            # - name: CARDIOFUSE_OIDC_AUDIENCE
+            #   value: cardiofuse
             - name: CARDIOFUSE_LOG_FORMAT
               value: json
             - name: CARDIOFUSE_MAX_CONCURRENT_JOBS

@@ -8,6 +8,7 @@ use super::error::{AppError, Problem};
 use super::files::serve_file;
 use super::studies::parse_id;
 use super::AppState;
+use crate::auth::Principal;
 use crate::jobs::JobState;
 use crate::pipeline;
 use crate::store::clock::{now_ms, rfc3339};
@@ -17,7 +18,7 @@ use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
+use axum::{Extension, Json};
 use futures_util::stream::{self, Stream};
 use sha2::{Digest, Sha256};
 use std::collections::VecDeque;
@@ -145,6 +146,7 @@ fn accepted(job: Job, replayed: bool) -> Response {
 )]
 pub async fn submit_job(
     State(state): State<AppState>,
+    Extension(principal): Extension<Principal>,
     headers: HeaderMap,
     body: Result<Json<SubmitJob>, JsonRejection>,
 ) -> Result<Response, AppError> {
@@ -185,6 +187,7 @@ pub async fn submit_job(
         request_sha256,
         idempotency_key: key,
         max_attempts: state.config.max_attempts,
+        tenant: principal.tenant.clone(),
     };
     match state.store.submit_job(new, now_ms()).await? {
         Submission::Created(job) => {
@@ -261,12 +264,16 @@ pub async fn get_job(
 )]
 pub async fn list_jobs(
     State(state): State<AppState>,
+    Extension(principal): Extension<Principal>,
     query: Result<Query<JobListQuery>, QueryRejection>,
 ) -> Result<Json<Page<Job>>, AppError> {
     let Query(q) = query?;
     let limit = page_limit(q.limit)?;
     let before = parse_cursor(q.cursor.as_deref())?;
-    let mut rows = state.store.list_jobs(q.state, before, limit + 1).await?;
+    let mut rows = state
+        .store
+        .list_jobs(&principal.tenant, q.state, before, limit + 1)
+        .await?;
     let next_cursor = (rows.len() > limit as usize).then(|| {
         rows.truncate(limit as usize);
         rows.last().map(|j| j.id.to_string()).unwrap_or_default()

@@ -11,10 +11,12 @@ pub mod dicomweb;
 pub mod dto;
 pub mod error;
 pub mod files;
+pub mod governance;
 pub mod health;
 pub mod jobs;
 pub mod openapi;
 pub mod pull;
+pub mod retention;
 pub mod studies;
 
 use crate::config::Config;
@@ -54,6 +56,8 @@ pub struct AppState {
     pub models: Option<Arc<SegmentationModels>>,
     /// The configured PACS (`--pacs`).
     pub pacs: Arc<dicomweb::client::PacsRegistry>,
+    /// How requests are authenticated (`--auth`).
+    pub auth: Arc<crate::auth::middleware::Authenticator>,
 }
 
 /// Why the application could not start.
@@ -134,6 +138,9 @@ impl Application {
         let pacs = dicomweb::client::PacsRegistry::new(config.pacs_endpoints()?).map_err(|e| {
             crate::config::ConfigError(format!("--pacs: cannot build the HTTP client: {e}"))
         })?;
+        let auth = crate::auth::middleware::Authenticator::build(&config.auth)
+            .await
+            .map_err(crate::config::ConfigError)?;
         let store = Store::open(&config.data_dir, &config.database_path()).await?;
         sweep_orphans(&store).await?;
         let config = Arc::new(config);
@@ -165,10 +172,13 @@ impl Application {
             shutdown: CancellationToken::new(),
             models,
             pacs: Arc::new(pacs),
+            auth: Arc::new(auth),
         };
         let router = router(state.clone());
         // deliveries of succeeded jobs to their PACS; stops with the server
         tokio::spawn(deliver::run_deliveries(state.clone()));
+        // --retention-days: purges old patient data; stops with the server
+        tokio::spawn(retention::run_retention(state.clone()));
         tracing::info!(port, data_dir = %state.config.data_dir.display(), "cardiofuse built");
         Ok(Application {
             listener,
@@ -206,7 +216,12 @@ impl Application {
             }
         });
         let serve_token = token.clone();
-        let served = axum::serve(self.listener, self.router)
+        // the peer address goes into the audit trail
+        let served = axum::serve(
+            self.listener,
+            self.router
+                .into_make_service_with_connect_info::<std::net::SocketAddr>(),
+        )
             .with_graceful_shutdown(async move { serve_token.cancelled().await })
             .await;
         tracing::info!("stopped accepting requests; stopping workers");
@@ -340,11 +355,16 @@ pub fn router(state: AppState) -> Router {
     let request_id = HeaderName::from_static(REQUEST_ID_HEADER);
     let upload_limit = usize::try_from(state.config.max_upload_bytes).unwrap_or(usize::MAX);
     let (api, doc) = openapi::api_router(upload_limit).split_for_parts();
+    let doc = openapi::secured(doc);
     let metrics = Arc::clone(&state.metrics);
     let json_limit = state.config.max_json_bytes;
     Router::new()
         .merge(api)
         .merge(utoipa_swagger_ui::SwaggerUi::new("/docs").url("/openapi.json", doc))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            crate::auth::middleware::guard,
+        ))
         .with_state(state)
         .layer(DefaultBodyLimit::max(json_limit))
         .layer(middleware::from_fn_with_state(metrics, observe_http))

@@ -126,6 +126,7 @@ fn pick_series(
 /// after it looked at the content type).
 pub(crate) async fn pull_study(
     state: AppState,
+    tenant: &str,
     body: axum::body::Bytes,
 ) -> Result<Response, AppError> {
     let req: PullStudy = serde_json::from_slice(&body)
@@ -183,6 +184,7 @@ pub(crate) async fn pull_study(
         attempts: 0,
         error: None,
         created_at: now_ms(),
+        tenant: tenant.to_owned(),
     };
     state.store.insert_import(&record).await?;
     tracing::info!(study = %record.id, pacs = %record.pacs, modality = record.modality.as_str(), "PACS import started");
@@ -302,6 +304,7 @@ async fn prepare(
     let max_inflated = state.config.max_decompressed_bytes;
     let modality = record.modality;
     let id = record.id;
+    let tenant = record.tenant.clone();
     let dir = staging.clone();
     tokio::task::spawn_blocking(move || -> Result<Ingest, AppError> {
         let mut inputs = Vec::with_capacity(parts.len());
@@ -341,6 +344,7 @@ async fn prepare(
             sha256: hex::encode(all.finalize()),
             instances,
             import_attempts: None,
+            tenant,
         })
     })
     .await

@@ -12,7 +12,9 @@ use crate::store::blobs::{fsync_dir, sha256_file, StagedFile, STUDY_VOLUME};
 use crate::store::clock::now_ms;
 use crate::store::pacs::InstanceRecord;
 use crate::store::studies::{DeleteStudy, Modality, StudyRecord};
+use crate::auth::Principal;
 use axum::extract::{Multipart, Path, Query, State};
+use axum::Extension;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -193,6 +195,7 @@ fn format_name(f: StudyFormat) -> String {
 )]
 pub async fn upload_study(
     State(state): State<AppState>,
+    Extension(principal): Extension<Principal>,
     request: axum::extract::Request,
 ) -> Result<Response, AppError> {
     let is_json = request
@@ -218,7 +221,7 @@ pub async fn upload_study(
                     ),
                 )
             })?;
-        return super::pull::pull_study(state, body).await;
+        return super::pull::pull_study(state, &principal.tenant, body).await;
     }
     let mut multipart = {
         use axum::extract::FromRequest;
@@ -279,6 +282,7 @@ pub async fn upload_study(
             sha256,
             instances: Vec::new(),
             import_attempts: None,
+            tenant: principal.tenant.clone(),
         },
     )
     .await?;
@@ -312,6 +316,8 @@ pub(crate) struct Ingest {
     pub instances: Vec<InstanceRecord>,
     /// For a pull: the attempts it took (its import moves to `ready` with the row).
     pub import_attempts: Option<u32>,
+    /// The tenant the study belongs to.
+    pub tenant: String,
 }
 
 /// The one ingest every route shares (upload, PACS pull, STOW-RS): decodes the
@@ -328,12 +334,20 @@ pub(crate) async fn ingest_staged(state: &AppState, job: Ingest) -> Result<Study
         ..LoadOptions::default()
     };
     let file_count = job.inputs.len() as u32;
+    let keep_raw = state.config.auth.keep_raw_inputs;
     let decoded = {
         let staging = job.staging.clone();
         let inputs = job.inputs.clone();
         let modality = job.modality;
         tokio::task::spawn_blocking(move || -> Result<Decoded, AppError> {
             let decoded = decode(&staging, &inputs, modality, &options)?;
+            if !keep_raw {
+                // the raw files carry the full patient headers; the volume and
+                // the de-identified DICOM sidecar are all later steps read
+                for input in &inputs {
+                    std::fs::remove_file(input).map_err(AppError::internal)?;
+                }
+            }
             fsync_dir(&staging).map_err(AppError::internal)?;
             Ok(decoded)
         })
@@ -371,6 +385,7 @@ pub(crate) async fn ingest_staged(state: &AppState, job: Ingest) -> Result<Study
         volume_bytes: decoded.volume_bytes,
         volume_sha256: decoded.volume_sha256,
         created_at: now_ms(),
+        tenant: job.tenant,
     };
     state
         .store
@@ -435,13 +450,18 @@ async fn with_source(state: &AppState, s: StudyRecord) -> Result<Study, AppError
 )]
 pub async fn list_studies(
     State(state): State<AppState>,
+    Extension(principal): Extension<Principal>,
     query: Result<Query<PageQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Json<Page<StudyResource>>, AppError> {
     let Query(q) = query?;
     let limit = page_limit(q.limit)?;
     let before = parse_cursor(q.cursor.as_deref())?;
-    let stored = state.store.list_studies(before, limit + 1).await?;
-    let pending = state.store.list_pending_imports(before, limit + 1).await?;
+    let tenant = &principal.tenant;
+    let stored = state.store.list_studies(tenant, before, limit + 1).await?;
+    let pending = state
+        .store
+        .list_pending_imports(tenant, before, limit + 1)
+        .await?;
     let mut items = Vec::with_capacity(stored.len() + pending.len());
     for s in stored {
         items.push(StudyResource::Ready(Box::new(
@@ -462,7 +482,8 @@ pub async fn list_studies(
     Ok(Json(Page { items, next_cursor }))
 }
 
-/// Delete a study and its files (409 while a queued or running job uses it).
+/// Delete a study and its files, with the finished jobs made from it and
+/// their artifacts (409 while a queued or running job uses it).
 #[utoipa::path(
     delete,
     path = "/v1/studies/{id}",
@@ -492,23 +513,31 @@ pub async fn delete_study(
         DeleteStudy::InUse => Err(AppError::conflict(
             "a queued or running job uses this study; cancel it or wait for it to finish",
         )),
-        DeleteStudy::Deleted => {
-            let dir = state.store.layout().study_dir(id);
-            tokio::task::spawn_blocking(move || std::fs::remove_dir_all(dir))
-                .await
-                .map_err(AppError::internal)?
-                .or_else(|e| {
-                    if e.kind() == std::io::ErrorKind::NotFound {
-                        Ok(())
-                    } else {
-                        Err(e)
-                    }
-                })
-                .map_err(AppError::internal)?;
-            tracing::info!(study = %id, "study deleted");
+        DeleteStudy::Deleted(jobs) => {
+            let layout = state.store.layout();
+            let mut dirs = vec![layout.study_dir(id)];
+            dirs.extend(jobs.iter().map(|j| layout.job_dir(*j)));
+            remove_dirs(dirs).await?;
+            tracing::info!(study = %id, jobs = jobs.len(), "study deleted with the jobs made from it");
             Ok(StatusCode::NO_CONTENT)
         }
     }
+}
+
+/// Removes directories (a missing one is already gone).
+pub(crate) async fn remove_dirs(dirs: Vec<PathBuf>) -> Result<(), AppError> {
+    tokio::task::spawn_blocking(move || -> std::io::Result<()> {
+        for dir in dirs {
+            match std::fs::remove_dir_all(&dir) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(e),
+                _ => {}
+            }
+        }
+        Ok(())
+    })
+    .await
+    .map_err(AppError::internal)?
+    .map_err(AppError::internal)
 }
 
 /// Download a study's canonical volume (NIfTI-1, gzip; LPS geometry written as RAS).

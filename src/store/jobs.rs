@@ -25,8 +25,10 @@ pub struct JobRecord {
     pub request: serde_json::Value,
     /// SHA-256 of the canonical request JSON (idempotency comparison).
     pub request_sha256: String,
-    /// Client-chosen key, unique.
+    /// Client-chosen key, unique within the tenant.
     pub idempotency_key: Option<String>,
+    /// The tenant it belongs to (and with it its artifacts and delivery).
+    pub tenant: String,
     /// Lifecycle state.
     pub state: JobState,
     /// Stage now (or last) running.
@@ -82,6 +84,7 @@ struct JobRow {
     finished_at: Option<i64>,
     updated_at: i64,
     review: Option<String>,
+    tenant: String,
 }
 
 fn uuid_column(name: &str, s: &str) -> Result<Uuid, StoreError> {
@@ -98,6 +101,7 @@ impl TryFrom<JobRow> for JobRecord {
             request: from_json("request", &r.request)?,
             request_sha256: r.request_sha256,
             idempotency_key: r.idempotency_key,
+            tenant: r.tenant,
             state: JobState::parse(&r.state)
                 .ok_or_else(|| StoreError::Malformed(format!("state {}", r.state)))?,
             stage: r.stage,
@@ -126,7 +130,8 @@ impl TryFrom<JobRow> for JobRecord {
     }
 }
 
-const SELECT_JOB: &str = "SELECT id, cta_study_id, spect_study_id, request, request_sha256, idempotency_key, state, stage, progress, attempts, max_attempts, run_at, lease_owner, lease_expires_at, cancel_requested, error, created_at, started_at, finished_at, updated_at, review FROM jobs";
+// the key a client sees is the per-tenant one (migration 20261225000100)
+const SELECT_JOB: &str = "SELECT id, cta_study_id, spect_study_id, request, request_sha256, tenant_idempotency_key AS idempotency_key, state, stage, progress, attempts, max_attempts, run_at, lease_owner, lease_expires_at, cancel_requested, error, created_at, started_at, finished_at, updated_at, review, tenant FROM jobs";
 
 /// One row of a job's history (what SSE streams).
 #[derive(Debug, Clone, PartialEq)]
@@ -200,10 +205,12 @@ pub struct NewJob {
     pub request: serde_json::Value,
     /// SHA-256 of the canonical body.
     pub request_sha256: String,
-    /// Optional idempotency key.
+    /// Optional idempotency key (scoped to the tenant).
     pub idempotency_key: Option<String>,
     /// Attempts allowed.
     pub max_attempts: u32,
+    /// The submitter's tenant: both studies must be its own.
+    pub tenant: String,
 }
 
 /// Which study of a submission is unusable.
@@ -331,9 +338,13 @@ async fn fetch_job(
 async fn study_modality(
     tx: &mut Transaction<'_, Sqlite>,
     id: Uuid,
+    tenant: &str,
 ) -> Result<Option<Modality>, StoreError> {
-    let m: Option<String> = sqlx::query_scalar("SELECT modality FROM studies WHERE id = ?1")
-        .bind(id.to_string())
+    // another tenant's study is as missing as one that does not exist
+    let m: Option<String> =
+        sqlx::query_scalar("SELECT modality FROM studies WHERE id = ?1 AND tenant = ?2")
+            .bind(id.to_string())
+            .bind(tenant)
         .fetch_optional(&mut **tx)
         .await?;
     Ok(m.as_deref().and_then(Modality::parse))
@@ -348,8 +359,9 @@ impl Store {
         let mut tx = self.writer().begin_with("BEGIN IMMEDIATE").await?;
         if let Some(key) = &job.idempotency_key {
             let row: Option<JobRow> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
-                "{SELECT_JOB} WHERE idempotency_key = ?1"
+                "{SELECT_JOB} WHERE tenant = ?1 AND tenant_idempotency_key = ?2"
             )))
+            .bind(&job.tenant)
             .bind(key)
             .fetch_optional(&mut *tx)
             .await?;
@@ -365,7 +377,7 @@ impl Store {
             (StudyRole::Cta, job.cta_study_id, Modality::Ct),
             (StudyRole::Spect, job.spect_study_id, Modality::Nm),
         ] {
-            match study_modality(&mut tx, id).await? {
+            match study_modality(&mut tx, id, &job.tenant).await? {
                 None => return Ok(Submission::MissingStudy(role)),
                 Some(m) if m != want => return Ok(Submission::WrongModality(role, m)),
                 Some(_) => {}
@@ -373,9 +385,9 @@ impl Store {
         }
         let id = Uuid::now_v7().to_string();
         sqlx::query(
-            "INSERT INTO jobs (id, cta_study_id, spect_study_id, request, request_sha256, idempotency_key,
-                               state, max_attempts, run_at, created_at, updated_at)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, 'queued', ?7, ?8, ?8, ?8)",
+            "INSERT INTO jobs (id, cta_study_id, spect_study_id, request, request_sha256, tenant_idempotency_key,
+                               state, max_attempts, run_at, created_at, updated_at, tenant)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, 'queued', ?7, ?8, ?8, ?8, ?9)",
         )
         .bind(&id)
         .bind(job.cta_study_id.to_string())
@@ -385,6 +397,7 @@ impl Store {
         .bind(&job.idempotency_key)
         .bind(job.max_attempts as i64)
         .bind(now)
+        .bind(&job.tenant)
         .execute(&mut *tx)
         .await?;
         insert_event(&mut tx, &id, now, "submitted").await?;
@@ -408,23 +421,25 @@ impl Store {
         row.map(JobRecord::try_from).transpose()
     }
 
-    /// Jobs newest first, optionally in one state, strictly older than `before`.
+    /// A tenant's jobs newest first, optionally in one state, strictly older than `before`.
     ///
     /// # Errors
     /// [`StoreError::Database`] or a malformed row.
     pub async fn list_jobs(
         &self,
+        tenant: &str,
         state: Option<JobState>,
         before: Option<Uuid>,
         limit: u32,
     ) -> Result<Vec<JobRecord>, StoreError> {
         let rows: Vec<JobRow> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
-            "{SELECT_JOB} WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR id < ?2)
+            "{SELECT_JOB} WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR id < ?2) AND tenant = ?4
              ORDER BY id DESC LIMIT ?3"
         )))
         .bind(state.map(JobState::as_str))
         .bind(before.map(|u| u.to_string()))
         .bind(limit as i64)
+        .bind(tenant)
         .fetch_all(self.reader())
         .await?;
         rows.into_iter().map(JobRecord::try_from).collect()

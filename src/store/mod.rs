@@ -11,6 +11,7 @@ pub mod blobs;
 pub mod clock;
 pub mod jobs;
 pub mod pacs;
+pub mod retention;
 pub mod studies;
 
 use sqlx::sqlite::{

@@ -56,6 +56,8 @@ pub struct ImportRecord {
     pub error: Option<serde_json::Value>,
     /// Unix ms.
     pub created_at: i64,
+    /// The tenant it belongs to.
+    pub tenant: String,
 }
 
 #[derive(sqlx::FromRow)]
@@ -69,6 +71,7 @@ struct ImportRow {
     attempts: i64,
     error: Option<String>,
     created_at: i64,
+    tenant: String,
 }
 
 impl TryFrom<ImportRow> for ImportRecord {
@@ -90,6 +93,7 @@ impl TryFrom<ImportRow> for ImportRecord {
                 .map(|e| super::from_json("error", e))
                 .transpose()?,
             created_at: r.created_at,
+            tenant: r.tenant,
         })
     }
 }
@@ -303,8 +307,8 @@ impl Store {
     /// [`StoreError::Database`].
     pub async fn insert_import(&self, r: &ImportRecord) -> Result<(), StoreError> {
         sqlx::query(
-            "INSERT INTO study_imports (id, modality, pacs, study_instance_uid, series_instance_uid, state, attempts, error, created_at, updated_at)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?9)",
+            "INSERT INTO study_imports (id, modality, pacs, study_instance_uid, series_instance_uid, state, attempts, error, created_at, updated_at, tenant)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?9, ?10)",
         )
         .bind(r.id.to_string())
         .bind(r.modality.as_str())
@@ -315,6 +319,7 @@ impl Store {
         .bind(r.attempts as i64)
         .bind(r.error.as_ref().map(|e| e.to_string()))
         .bind(r.created_at)
+        .bind(&r.tenant)
         .execute(self.writer())
         .await?;
         Ok(())
@@ -350,7 +355,7 @@ impl Store {
     /// [`StoreError::Database`] or a malformed row.
     pub async fn get_import(&self, id: Uuid) -> Result<Option<ImportRecord>, StoreError> {
         let row: Option<ImportRow> = sqlx::query_as(
-            "SELECT id, modality, pacs, study_instance_uid, series_instance_uid, state, attempts, error, created_at FROM study_imports WHERE id = ?1",
+            "SELECT id, modality, pacs, study_instance_uid, series_instance_uid, state, attempts, error, created_at, tenant FROM study_imports WHERE id = ?1",
         )
         .bind(id.to_string())
         .fetch_optional(self.reader())
@@ -365,15 +370,17 @@ impl Store {
     /// [`StoreError::Database`] or a malformed row.
     pub async fn list_pending_imports(
         &self,
+        tenant: &str,
         before: Option<Uuid>,
         limit: u32,
     ) -> Result<Vec<ImportRecord>, StoreError> {
         let rows: Vec<ImportRow> = sqlx::query_as(
-            "SELECT id, modality, pacs, study_instance_uid, series_instance_uid, state, attempts, error, created_at FROM study_imports
-             WHERE state != 'ready' AND (?1 IS NULL OR id < ?1) ORDER BY id DESC LIMIT ?2",
+            "SELECT id, modality, pacs, study_instance_uid, series_instance_uid, state, attempts, error, created_at, tenant FROM study_imports
+             WHERE state != 'ready' AND (?1 IS NULL OR id < ?1) AND tenant = ?3 ORDER BY id DESC LIMIT ?2",
         )
         .bind(before.map(|u| u.to_string()))
         .bind(limit as i64)
+        .bind(tenant)
         .fetch_all(self.reader())
         .await?;
         rows.into_iter().map(ImportRecord::try_from).collect()
@@ -458,13 +465,19 @@ impl Store {
     ///
     /// # Errors
     /// [`StoreError::Database`].
-    pub async fn known_instances(&self, uids: &[String]) -> Result<Vec<String>, StoreError> {
+    pub async fn known_instances(
+        &self,
+        tenant: &str,
+        uids: &[String],
+    ) -> Result<Vec<String>, StoreError> {
         let mut known = Vec::new();
         for uid in uids {
             let hit: Option<String> = sqlx::query_scalar(
-                "SELECT sop_instance_uid FROM dicom_instances WHERE sop_instance_uid = ?1 LIMIT 1",
+                "SELECT sop_instance_uid FROM dicom_instances WHERE sop_instance_uid = ?1
+                 AND study_id IN (SELECT id FROM studies WHERE tenant = ?2) LIMIT 1",
             )
             .bind(uid)
+            .bind(tenant)
             .fetch_optional(self.reader())
             .await?;
             known.extend(hit);
@@ -478,6 +491,7 @@ impl Store {
     /// [`StoreError::Database`].
     pub async fn dicom_series(
         &self,
+        tenant: &str,
         study_instance_uid: Option<&str>,
         limit: u32,
         offset: u32,
@@ -486,12 +500,14 @@ impl Store {
             "SELECT study_instance_uid, series_instance_uid, MIN(modality) AS modality,
                     COUNT(DISTINCT sop_instance_uid) AS instances, MAX(study_id) AS study_id
              FROM dicom_instances WHERE (?1 IS NULL OR study_instance_uid = ?1)
+               AND study_id IN (SELECT id FROM studies WHERE tenant = ?4)
              GROUP BY study_instance_uid, series_instance_uid
              ORDER BY study_instance_uid, series_instance_uid LIMIT ?2 OFFSET ?3",
         )
         .bind(study_instance_uid)
         .bind(limit as i64)
         .bind(offset as i64)
+        .bind(tenant)
         .fetch_all(self.reader())
         .await?)
     }
@@ -502,6 +518,7 @@ impl Store {
     /// [`StoreError::Database`].
     pub async fn dicom_studies(
         &self,
+        tenant: &str,
         study_instance_uid: Option<&str>,
         limit: u32,
         offset: u32,
@@ -511,11 +528,13 @@ impl Store {
                     COUNT(DISTINCT series_instance_uid) AS series,
                     COUNT(DISTINCT sop_instance_uid) AS instances
              FROM dicom_instances WHERE (?1 IS NULL OR study_instance_uid = ?1)
+               AND study_id IN (SELECT id FROM studies WHERE tenant = ?4)
              GROUP BY study_instance_uid ORDER BY study_instance_uid LIMIT ?2 OFFSET ?3",
         )
         .bind(study_instance_uid)
         .bind(limit as i64)
         .bind(offset as i64)
+        .bind(tenant)
         .fetch_all(self.reader())
         .await?)
     }
@@ -526,6 +545,7 @@ impl Store {
     /// [`StoreError::Database`].
     pub async fn dicom_instances(
         &self,
+        tenant: &str,
         study_instance_uid: &str,
         series_instance_uid: &str,
         limit: u32,
@@ -535,6 +555,7 @@ impl Store {
             "SELECT sop_instance_uid, MAX(study_id) AS study_id, study_instance_uid, series_instance_uid,
                     sop_class_uid, modality, instance_number, number_of_frames
              FROM dicom_instances WHERE study_instance_uid = ?1 AND series_instance_uid = ?2
+               AND study_id IN (SELECT id FROM studies WHERE tenant = ?5)
              GROUP BY sop_instance_uid
              ORDER BY instance_number, sop_instance_uid LIMIT ?3 OFFSET ?4",
         )
@@ -542,6 +563,7 @@ impl Store {
         .bind(series_instance_uid)
         .bind(limit as i64)
         .bind(offset as i64)
+        .bind(tenant)
         .fetch_all(self.reader())
         .await?)
     }

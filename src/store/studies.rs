@@ -62,6 +62,8 @@ pub struct StudyRecord {
     pub volume_sha256: String,
     /// Unix ms.
     pub created_at: i64,
+    /// The tenant it belongs to.
+    pub tenant: String,
 }
 
 #[derive(sqlx::FromRow)]
@@ -78,6 +80,7 @@ struct StudyRow {
     volume_bytes: i64,
     volume_sha256: String,
     created_at: i64,
+    tenant: String,
 }
 
 impl TryFrom<StudyRow> for StudyRecord {
@@ -97,6 +100,7 @@ impl TryFrom<StudyRow> for StudyRecord {
             volume_bytes: r.volume_bytes as u64,
             volume_sha256: r.volume_sha256,
             created_at: r.created_at,
+            tenant: r.tenant,
         })
     }
 }
@@ -107,8 +111,8 @@ pub(crate) async fn insert_study_row(
     s: &StudyRecord,
 ) -> Result<(), StoreError> {
     sqlx::query(
-            "INSERT INTO studies (id, modality, format, dims, spacing, index_to_lps, file_count, bytes, sha256, volume_bytes, volume_sha256, created_at)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
+            "INSERT INTO studies (id, modality, format, dims, spacing, index_to_lps, file_count, bytes, sha256, volume_bytes, volume_sha256, created_at, tenant)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
         )
         .bind(s.id.to_string())
         .bind(s.modality.as_str())
@@ -122,6 +126,7 @@ pub(crate) async fn insert_study_row(
         .bind(s.volume_bytes as i64)
         .bind(&s.volume_sha256)
         .bind(s.created_at)
+        .bind(&s.tenant)
         .execute(&mut **tx)
         .await?;
     Ok(())
@@ -130,8 +135,9 @@ pub(crate) async fn insert_study_row(
 /// Outcome of [`Store::delete_study`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DeleteStudy {
-    /// The row is gone (its files are removed next).
-    Deleted,
+    /// The row is gone, with the finished jobs made from it (their ids:
+    /// remove their directories too); the study's files are removed next.
+    Deleted(Vec<Uuid>),
     /// No such study.
     NotFound,
     /// A queued or running job uses it; cancel or wait for the job.
@@ -156,7 +162,7 @@ impl Store {
     /// [`StoreError::Database`] or a malformed row.
     pub async fn get_study(&self, id: Uuid) -> Result<Option<StudyRecord>, StoreError> {
         let row: Option<StudyRow> = sqlx::query_as(
-            "SELECT id, modality, format, dims, spacing, index_to_lps, file_count, bytes, sha256, volume_bytes, volume_sha256, created_at
+            "SELECT id, modality, format, dims, spacing, index_to_lps, file_count, bytes, sha256, volume_bytes, volume_sha256, created_at, tenant
              FROM studies WHERE id = ?1",
         )
             .bind(id.to_string())
@@ -165,28 +171,32 @@ impl Store {
         row.map(StudyRecord::try_from).transpose()
     }
 
-    /// Studies newest first, strictly older than `before` when given.
+    /// A tenant's studies newest first, strictly older than `before` when given.
     ///
     /// # Errors
     /// [`StoreError::Database`] or a malformed row.
     pub async fn list_studies(
         &self,
+        tenant: &str,
         before: Option<Uuid>,
         limit: u32,
     ) -> Result<Vec<StudyRecord>, StoreError> {
         let rows: Vec<StudyRow> = sqlx::query_as(
-            "SELECT id, modality, format, dims, spacing, index_to_lps, file_count, bytes, sha256, volume_bytes, volume_sha256, created_at
-             FROM studies WHERE (?1 IS NULL OR id < ?1) ORDER BY id DESC LIMIT ?2",
+            "SELECT id, modality, format, dims, spacing, index_to_lps, file_count, bytes, sha256, volume_bytes, volume_sha256, created_at, tenant
+             FROM studies WHERE (?1 IS NULL OR id < ?1) AND tenant = ?3 ORDER BY id DESC LIMIT ?2",
         )
         .bind(before.map(|u| u.to_string()))
         .bind(limit as i64)
+        .bind(tenant)
         .fetch_all(self.reader())
         .await?;
         rows.into_iter().map(StudyRecord::try_from).collect()
     }
 
     /// Deletes a study's row unless a live job uses it (checked under the write lock,
-    /// so no job can be submitted against it in between).
+    /// so no job can be submitted against it in between), and with it every
+    /// finished job made from it: their artifacts derive from this patient's
+    /// data and must not outlive it.
     ///
     /// # Errors
     /// [`StoreError::Database`].
@@ -210,12 +220,21 @@ impl Store {
         if live > 0 {
             return Ok(DeleteStudy::InUse);
         }
+        // events, metrics, artifacts and deliveries go with their job (ON DELETE CASCADE)
+        let jobs: Vec<String> = sqlx::query_scalar(
+            "DELETE FROM jobs WHERE cta_study_id = ?1 OR spect_study_id = ?1 RETURNING id",
+        )
+        .bind(&id)
+        .fetch_all(&mut *tx)
+        .await?;
         sqlx::query("DELETE FROM studies WHERE id = ?1")
             .bind(&id)
             .execute(&mut *tx)
             .await?;
         tx.commit().await?;
-        Ok(DeleteStudy::Deleted)
+        Ok(DeleteStudy::Deleted(
+            jobs.iter().filter_map(|j| Uuid::parse_str(j).ok()).collect(),
+        ))
     }
 
     /// Every stored study id (for the start-up sweep of orphaned directories).

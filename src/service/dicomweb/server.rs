@@ -11,6 +11,7 @@ use super::{attr, attr_str, identify_dicom_part, is_dicom_part, read_related, re
 use super::{MultipartError, DICOM_JSON};
 use crate::service::error::{AppError, Problem};
 use crate::service::studies::{ingest_staged, Ingest};
+use crate::auth::Principal;
 use crate::service::AppState;
 use crate::store::pacs::InstanceRecord;
 use crate::store::studies::Modality;
@@ -18,6 +19,7 @@ use axum::body::Body;
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::Extension;
 use serde_json::{json, Map, Value};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -90,10 +92,11 @@ fn base_url(headers: &HeaderMap) -> String {
 )]
 pub async fn stow(
     State(state): State<AppState>,
+    Extension(principal): Extension<Principal>,
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, AppError> {
-    stow_inner(state, headers, body, None).await
+    stow_inner(state, &principal.tenant, headers, body, None).await
 }
 
 /// Store instances into one study (STOW-RS); an instance of another study fails (0xA900).
@@ -114,6 +117,7 @@ pub async fn stow(
 )]
 pub async fn stow_study(
     State(state): State<AppState>,
+    Extension(principal): Extension<Principal>,
     Path(study): Path<String>,
     headers: HeaderMap,
     body: Body,
@@ -124,11 +128,12 @@ pub async fn stow_study(
             study.chars().take(80).collect::<String>()
         )));
     }
-    stow_inner(state, headers, body, Some(study)).await
+    stow_inner(state, &principal.tenant, headers, body, Some(study)).await
 }
 
 async fn stow_inner(
     state: AppState,
+    tenant: &str,
     headers: HeaderMap,
     body: Body,
     only_study: Option<String>,
@@ -273,12 +278,17 @@ async fn stow_inner(
             .iter()
             .map(|m| m.identity.sop_instance_uid.clone())
             .collect();
-        let known = state.store.known_instances(&uids).await?;
+        let known = state.store.known_instances(tenant, &uids).await?;
         if known.len() == uids.len() {
             // a repeated push: already held, nothing new to build
             let existing = state
                 .store
-                .dicom_series(Some(&members[0].identity.study_instance_uid), 10_000, 0)
+                .dicom_series(
+                    tenant,
+                    Some(&members[0].identity.study_instance_uid),
+                    10_000,
+                    0,
+                )
                 .await?
                 .into_iter()
                 .find(|s| s.series_instance_uid == series)
@@ -293,7 +303,7 @@ async fn stow_inner(
                 continue;
             }
         }
-        let outcome = store_series(&state, &staging, &series, &members).await;
+        let outcome = store_series(&state, tenant, &staging, &series, &members).await;
         match outcome {
             Ok(study_id) => {
                 tracing::info!(study = %study_id, instances = members.len(), "STOW-RS series stored as a study");
@@ -328,6 +338,7 @@ async fn stow_inner(
 /// Moves one series' files into their own staging directory and ingests them.
 async fn store_series(
     state: &AppState,
+    tenant: &str,
     staging: &std::path::Path,
     series: &str,
     members: &[Good],
@@ -388,6 +399,7 @@ async fn store_series(
             sha256,
             instances,
             import_attempts: None,
+            tenant: tenant.to_owned(),
         },
     )
     .await?;
@@ -526,6 +538,7 @@ fn check_uid(uid: &str) -> Result<(), AppError> {
 )]
 pub async fn qido_studies(
     State(state): State<AppState>,
+    Extension(principal): Extension<Principal>,
     query: Result<Query<QidoQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, AppError> {
     let Query(q) = query?;
@@ -535,7 +548,12 @@ pub async fn qido_studies(
     let (limit, offset) = page(&q);
     let rows = state
         .store
-        .dicom_studies(q.study_instance_uid.as_deref(), limit, offset)
+        .dicom_studies(
+            &principal.tenant,
+            q.study_instance_uid.as_deref(),
+            limit,
+            offset,
+        )
         .await?;
     Ok(dicom_json(
         rows.into_iter()
@@ -566,6 +584,7 @@ pub async fn qido_studies(
 )]
 pub async fn qido_series(
     State(state): State<AppState>,
+    Extension(principal): Extension<Principal>,
     Path(study): Path<String>,
     headers: HeaderMap,
     query: Result<Query<QidoQuery>, axum::extract::rejection::QueryRejection>,
@@ -576,7 +595,7 @@ pub async fn qido_series(
     let base = base_url(&headers);
     let rows = state
         .store
-        .dicom_series(Some(&study), limit, offset)
+        .dicom_series(&principal.tenant, Some(&study), limit, offset)
         .await?;
     Ok(dicom_json(
         rows.into_iter()
@@ -610,6 +629,7 @@ pub async fn qido_series(
 )]
 pub async fn qido_instances(
     State(state): State<AppState>,
+    Extension(principal): Extension<Principal>,
     Path((study, series)): Path<(String, String)>,
     query: Result<Query<QidoQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, AppError> {
@@ -619,7 +639,7 @@ pub async fn qido_instances(
     let (limit, offset) = page(&q);
     let rows = state
         .store
-        .dicom_instances(&study, &series, limit, offset)
+        .dicom_instances(&principal.tenant, &study, &series, limit, offset)
         .await?;
     Ok(dicom_json(
         rows.into_iter()

@@ -1,0 +1,286 @@
+//! The guard every request passes (a layer over the whole router, so it runs
+//! after routing and sees the matched route template).
+//!
+//! In order: public probes pass; the caller is authenticated (401 with
+//! `WWW-Authenticate`); its role is checked against the route's rule (403);
+//! a `{id}` naming another tenant's study or job is answered exactly like a
+//! missing one (404); the [`Principal`] is put in the request's extensions
+//! for the handlers; and the outcome is written to the audit trail. A
+//! patient-data response whose audit row cannot be written is replaced by a
+//! 500: no unaudited access.
+
+use super::audit::{self, AuditEntry};
+use super::oidc::OidcVerifier;
+use super::policy::{self, Owned};
+use super::{tokens, AuthMode, AuthSettings, Principal};
+use crate::service::error::AppError;
+use crate::service::AppState;
+use crate::store::clock::now_ms;
+use crate::store::Store;
+use crate::telemetry::REQUEST_ID_HEADER;
+use axum::extract::{ConnectInfo, MatchedPath, Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use base64::Engine;
+use std::net::SocketAddr;
+
+/// How this server authenticates, built once at start.
+#[derive(Debug)]
+pub enum Authenticator {
+    /// `--auth none`: everyone is [`Principal::anonymous`].
+    None,
+    /// `--auth static`: tokens in `api_tokens`.
+    Static,
+    /// `--auth oidc`.
+    Oidc(Box<OidcVerifier>),
+}
+
+impl Authenticator {
+    /// Builds from the settings; for OIDC, loads the provider's keys once so a
+    /// wrong JWKS source fails at start.
+    ///
+    /// # Errors
+    /// A message naming the flag to change.
+    pub async fn build(s: &AuthSettings) -> Result<Self, String> {
+        Ok(match s.mode {
+            AuthMode::None => Authenticator::None,
+            AuthMode::Static => Authenticator::Static,
+            AuthMode::Oidc => {
+                let v = OidcVerifier::new(s)?;
+                let n = v.prime().await.map_err(|e| e.to_string())?;
+                tracing::info!(keys = n, "OIDC keys loaded");
+                Authenticator::Oidc(Box::new(v))
+            }
+        })
+    }
+}
+
+/// What the audit row of this request says besides the outcome.
+struct Context {
+    action: String,
+    resource: String,
+    request_id: String,
+    client: String,
+}
+
+impl Context {
+    fn entry(&self, p: Option<&Principal>, outcome: &str, status: StatusCode) -> AuditEntry {
+        AuditEntry {
+            at: now_ms(),
+            actor: p.map_or("-".into(), |p| p.actor.clone()),
+            tenant: p.map_or("-".into(), |p| p.tenant.clone()),
+            role: p.map_or("-".into(), |p| p.role.as_str().into()),
+            action: self.action.clone(),
+            resource: self.resource.clone(),
+            outcome: outcome.into(),
+            status: status.as_u16(),
+            request_id: self.request_id.clone(),
+            client: self.client.clone(),
+        }
+    }
+}
+
+fn is_docs(template: Option<&str>) -> bool {
+    template.is_some_and(|t| t == "/openapi.json" || t == "/docs" || t.starts_with("/docs/"))
+}
+
+/// The credential the request carries: a bearer token, or (for the docs
+/// pages only, which a browser opens without a script) the password of HTTP
+/// Basic authentication.
+fn credential(req: &Request, docs: bool) -> Option<String> {
+    let value = req.headers().get(header::AUTHORIZATION)?.to_str().ok()?;
+    let (scheme, rest) = value.split_once(' ')?;
+    if scheme.eq_ignore_ascii_case("bearer") {
+        return Some(rest.trim().to_owned());
+    }
+    if docs && scheme.eq_ignore_ascii_case("basic") {
+        let raw = base64::engine::general_purpose::STANDARD
+            .decode(rest.trim())
+            .ok()?;
+        let text = String::from_utf8(raw).ok()?;
+        return text.split_once(':').map(|(_, pw)| pw.to_owned());
+    }
+    None
+}
+
+async fn authenticate(state: &AppState, req: &Request, docs: bool) -> Result<Principal, String> {
+    match state.auth.as_ref() {
+        Authenticator::None => Ok(Principal::anonymous()),
+        Authenticator::Static => {
+            let token = credential(req, docs).ok_or("a bearer token is required")?;
+            match tokens::lookup(&state.store, &token).await {
+                Ok(Some(t)) => Ok(Principal {
+                    actor: format!("token:{}", t.id),
+                    tenant: t.tenant,
+                    role: t.role,
+                }),
+                Ok(None) => Err("the token is unknown or revoked".into()),
+                Err(e) => {
+                    tracing::error!(error = %e, "token lookup failed");
+                    Err("the token could not be checked".into())
+                }
+            }
+        }
+        Authenticator::Oidc(v) => {
+            let token = credential(req, docs).ok_or("a bearer token is required")?;
+            v.verify(&token).await.map_err(|e| e.to_string())
+        }
+    }
+}
+
+/// The tenant owning the study or job `id`, if it exists.
+async fn owner(store: &Store, what: Owned, id: &str) -> Result<Option<String>, crate::store::StoreError> {
+    let sql = match what {
+        Owned::Study => {
+            "SELECT tenant FROM studies WHERE id = ?1 UNION ALL SELECT tenant FROM study_imports WHERE id = ?1 LIMIT 1"
+        }
+        Owned::Job => "SELECT tenant FROM jobs WHERE id = ?1",
+    };
+    Ok(sqlx::query_scalar(sql)
+        .bind(id)
+        .fetch_optional(store.reader())
+        .await?)
+}
+
+fn unauthorized(detail: &str, docs: bool) -> Response {
+    let mut r = AppError::client(
+        StatusCode::UNAUTHORIZED,
+        "unauthenticated",
+        "Authentication required",
+        format!("{detail}; send `Authorization: Bearer <token>`"),
+    )
+    .into_response();
+    let challenge = if docs {
+        r#"Basic realm="cardiofuse", charset="UTF-8""#
+    } else {
+        r#"Bearer realm="cardiofuse""#
+    };
+    r.headers_mut()
+        .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static(challenge));
+    r
+}
+
+async fn audit_refusal(state: &AppState, entry: AuditEntry) {
+    if let Err(e) = audit::record(&state.store, &entry).await {
+        tracing::error!(error = %e, "writing the audit row of a refused request failed");
+    }
+}
+
+/// The middleware (see the module docs).
+pub async fn guard(State(state): State<AppState>, mut req: Request, next: Next) -> Response {
+    let template = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_owned());
+    let rule = policy::rule_for(req.method(), template.as_deref());
+    let Some(need) = rule.role else {
+        return next.run(req).await;
+    };
+    let docs = is_docs(template.as_deref());
+    let ctx = Context {
+        action: format!(
+            "{} {}",
+            req.method(),
+            template.as_deref().unwrap_or("(unmatched)")
+        ),
+        resource: req.uri().path().chars().take(512).collect(),
+        request_id: req
+            .headers()
+            .get(REQUEST_ID_HEADER)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("-")
+            .to_owned(),
+        client: req
+            .extensions()
+            .get::<ConnectInfo<SocketAddr>>()
+            .map_or_else(|| "-".to_owned(), |c| c.0.to_string()),
+    };
+    let principal = match authenticate(&state, &req, docs).await {
+        Ok(p) => p,
+        Err(why) => {
+            audit_refusal(&state, ctx.entry(None, "denied", StatusCode::UNAUTHORIZED)).await;
+            return unauthorized(&why, docs);
+        }
+    };
+    if principal.role < need {
+        audit_refusal(
+            &state,
+            ctx.entry(Some(&principal), "denied", StatusCode::FORBIDDEN),
+        )
+        .await;
+        return AppError::client(
+            StatusCode::FORBIDDEN,
+            "forbidden",
+            "Forbidden",
+            format!(
+                "this needs the role {} or above; the caller is {}",
+                need.as_str(),
+                principal.role.as_str()
+            ),
+        )
+        .into_response();
+    }
+    if let Some(what) = rule.owned {
+        // both owned templates are /v1/<kind>/{id}…: the id is the fourth segment
+        if let Some(id) = ctx.resource.split('/').nth(3).filter(|s| !s.is_empty()) {
+            match owner(&state.store, what, id).await {
+                Ok(Some(t)) if t != principal.tenant => {
+                    audit_refusal(
+                        &state,
+                        ctx.entry(Some(&principal), "denied", StatusCode::NOT_FOUND),
+                    )
+                    .await;
+                    let kind = match what {
+                        Owned::Study => "study",
+                        Owned::Job => "job",
+                    };
+                    return AppError::not_found(kind, id).into_response();
+                }
+                Ok(_) => {}
+                Err(e) => return AppError::from(e).into_response(),
+            }
+        }
+    }
+    req.extensions_mut().insert(principal.clone());
+    let response = next.run(req).await;
+    if rule.audited {
+        let status = response.status();
+        let outcome = if status.is_client_error() || status.is_server_error() {
+            "failed"
+        } else {
+            "allowed"
+        };
+        if let Err(e) = audit::record(&state.store, &ctx.entry(Some(&principal), outcome, status)).await {
+            // fail closed: patient data is not handed out unaudited
+            return AppError::internal(format!("writing the audit row failed: {e}")).into_response();
+        }
+    }
+    response
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn req(auth: &str) -> Request {
+        Request::builder()
+            .header(header::AUTHORIZATION, auth)
+            .body(axum::body::Body::empty())
+            .unwrap()
+    }
+
+    #[test]
+    fn bearer_everywhere_basic_only_on_the_docs() {
+        assert_eq!(credential(&req("Bearer abc"), false).as_deref(), Some("abc"));
+        assert_eq!(credential(&req("bearer abc "), true).as_deref(), Some("abc"));
+        // "user:cf_x"
+        let basic = format!(
+            "Basic {}",
+            base64::engine::general_purpose::STANDARD.encode("user:cf_x")
+        );
+        assert_eq!(credential(&req(&basic), true).as_deref(), Some("cf_x"));
+        assert_eq!(credential(&req(&basic), false), None);
+        assert_eq!(credential(&req("Token abc"), false), None);
+    }
+}
