@@ -37,8 +37,13 @@ async fn token(data_dir: &Path, tenant: &str, role: Role) -> String {
 }
 
 async fn static_app(dir: &Path) -> TestApp {
+    static_app_with(dir, 1).await
+}
+
+async fn static_app_with(dir: &Path, workers: usize) -> TestApp {
     TestApp::start_in(dir, |c| {
         c.auth.mode = AuthMode::Static;
+        c.max_concurrent_jobs = workers;
         // a PACS that refuses connections: deliveries fail fast, and can be retried
         c.pacs = vec!["dead=http://127.0.0.1:9 retries=0 timeout-ms=500".into()];
     })
@@ -79,6 +84,7 @@ struct Ctx {
     victim_study: String,
     job: String,
     victim_job: String,
+    queued_job: String,
     dicom_study: String,
     dicom_series: String,
     nm: Vec<u8>,
@@ -90,6 +96,8 @@ impl Ctx {
         let job = if method == "DELETE" { &self.victim_job } else { &self.job };
         let path = if template.starts_with("/v1/studies/") {
             template.replace("{id}", study)
+        } else if template.ends_with("/cancel") {
+            template.replace("{id}", &self.queued_job)
         } else {
             template.replace("{id}", job)
         };
@@ -197,8 +205,15 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
         .get_json(&format!("/dicom-web/studies/{dicom_study}/series"))
         .await;
     let dicom_series = s[0]["0020000E"]["Value"][0].as_str().unwrap().to_owned();
+    // a job that stays queued, to cancel: the same data directory without workers
+    let client = app.client.clone();
+    app.stop().await;
+    let mut app = static_app_with(dir.path(), 0).await;
+    app.client = client;
+    let queued_job = app.submit_ok(&scanner_job(&cta, &spect)).await;
     let ctx = Ctx {
         base: app.base.clone(),
+        queued_job,
         study: cta.clone(),
         cta: cta.clone(),
         spect: spect.clone(),
@@ -252,7 +267,7 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
         assert!(status.is_success(), "{op} as {need:?} of the owner: {status} {text}");
         checked += 1;
     }
-    assert!(checked >= 25);
+    assert_eq!(checked, ops.len() - 2, "every operation but the two probes is guarded");
 
     // lists show only one's own
     let list = |c: reqwest::Client, path: &str| {

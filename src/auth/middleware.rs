@@ -104,11 +104,13 @@ fn credential(req: &Request, docs: bool) -> Option<String> {
     None
 }
 
-async fn authenticate(state: &AppState, req: &Request, docs: bool) -> Result<Principal, String> {
+/// `credential` is read from the request beforehand: a `&Request` held across
+/// an await would make the middleware's future not `Send` (the body is not `Sync`).
+async fn authenticate(state: &AppState, credential: Option<String>) -> Result<Principal, String> {
     match state.auth.as_ref() {
         Authenticator::None => Ok(Principal::anonymous()),
         Authenticator::Static => {
-            let token = credential(req, docs).ok_or("a bearer token is required")?;
+            let token = credential.ok_or("a bearer token is required")?;
             match tokens::lookup(&state.store, &token).await {
                 Ok(Some(t)) => Ok(Principal {
                     actor: format!("token:{}", t.id),
@@ -123,7 +125,7 @@ async fn authenticate(state: &AppState, req: &Request, docs: bool) -> Result<Pri
             }
         }
         Authenticator::Oidc(v) => {
-            let token = credential(req, docs).ok_or("a bearer token is required")?;
+            let token = credential.ok_or("a bearer token is required")?;
             v.verify(&token).await.map_err(|e| e.to_string())
         }
     }
@@ -196,7 +198,8 @@ pub async fn guard(State(state): State<AppState>, mut req: Request, next: Next) 
             .get::<ConnectInfo<SocketAddr>>()
             .map_or_else(|| "-".to_owned(), |c| c.0.to_string()),
     };
-    let principal = match authenticate(&state, &req, docs).await {
+    let presented = credential(&req, docs);
+    let principal = match authenticate(&state, presented).await {
         Ok(p) => p,
         Err(why) => {
             audit_refusal(&state, ctx.entry(None, "denied", StatusCode::UNAUTHORIZED)).await;

@@ -133,7 +133,7 @@ pub(crate) async fn insert_study_row(
 }
 
 /// Outcome of [`Store::delete_study`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum DeleteStudy {
     /// The row is gone, with the finished jobs made from it (their ids:
     /// remove their directories too); the study's files are removed next.
