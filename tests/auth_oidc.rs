@@ -153,16 +153,20 @@ async fn a_real_mock_provider_is_found_by_discovery_and_its_tokens_accepted() {
     })
     .await;
     let token = |aud: &str, roles: &str| {
-        let form = [
-            ("grant_type", "client_credentials"),
-            ("aud", aud),
-            ("sub", "alice"),
-            ("tenant", "ward-a"),
-            ("roles", roles),
-        ];
+        // every value is URL-safe as written: no encoding needed
+        let body = format!("grant_type=client_credentials&aud={aud}&sub=alice&tenant=ward-a&roles={roles}");
         let url = format!("{issuer}/token");
         async move {
-            let v: Value = reqwest::Client::new().post(url).form(&form).send().await.unwrap().json().await.unwrap();
+            let v: Value = reqwest::Client::new()
+                .post(url)
+                .header("content-type", "application/x-www-form-urlencoded")
+                .body(body)
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
             v["access_token"].as_str().unwrap().to_owned()
         }
     };
