@@ -20,7 +20,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run the HTTP service.
-    Serve(Config),
+    Serve(Box<Config>),
     /// Write the OpenAPI document (default openapi/openapi.json) and the
     /// JSON Schema of report.json (default openapi/report.schema.json).
     Openapi {
@@ -63,7 +63,7 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Serve(config) => serve(config),
+        Command::Serve(config) => serve(*config),
         Command::Openapi { out, report_schema } => {
             write_text(&out, &cardiofuse::service::openapi::document_json()?)?;
             write_text(

@@ -21,7 +21,10 @@ fn client_with(token: &str) -> reqwest::Client {
         reqwest::header::AUTHORIZATION,
         format!("Bearer {token}").parse().unwrap(),
     );
-    reqwest::Client::builder().default_headers(h).build().unwrap()
+    reqwest::Client::builder()
+        .default_headers(h)
+        .build()
+        .unwrap()
 }
 
 /// Makes a token through the library (the CLI's own test is below).
@@ -59,7 +62,11 @@ fn phantom_nm() -> (tempfile::TempDir, Vec<u8>) {
         .args(["--seed", "31", "--preset", "small", "--format", "dicom"])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let nm = std::fs::read(dir.path().join("dicom/spect.dcm")).unwrap();
     (dir, nm)
 }
@@ -92,8 +99,16 @@ struct Ctx {
 
 impl Ctx {
     fn url(&self, method: &str, template: &str) -> String {
-        let study = if method == "DELETE" { &self.victim_study } else { &self.study };
-        let job = if method == "DELETE" { &self.victim_job } else { &self.job };
+        let study = if method == "DELETE" {
+            &self.victim_study
+        } else {
+            &self.study
+        };
+        let job = if method == "DELETE" {
+            &self.victim_job
+        } else {
+            &self.job
+        };
         let path = if template.starts_with("/v1/studies/") {
             template.replace("{id}", study)
         } else if template.ends_with("/cancel") {
@@ -109,17 +124,20 @@ impl Ctx {
     }
 
     /// The request of one operation, ready to send with any client.
-    fn request(&self, c: &reqwest::Client, method: &str, template: &str) -> reqwest::RequestBuilder {
+    fn request(
+        &self,
+        c: &reqwest::Client,
+        method: &str,
+        template: &str,
+    ) -> reqwest::RequestBuilder {
         let url = self.url(method, template);
         match (method, template) {
             ("POST", "/v1/studies") => {
-                let form = reqwest::multipart::Form::new()
-                    .text("modality", "CT")
-                    .part(
-                        "file",
-                        reqwest::multipart::Part::bytes(nifti_gz(&cta_volume()))
-                            .file_name("cta.nii.gz"),
-                    );
+                let form = reqwest::multipart::Form::new().text("modality", "CT").part(
+                    "file",
+                    reqwest::multipart::Part::bytes(nifti_gz(&cta_volume()))
+                        .file_name("cta.nii.gz"),
+                );
                 c.post(url).multipart(form)
             }
             ("POST", "/v1/jobs") => c.post(url).json(&scanner_job(&self.cta, &self.spect)),
@@ -200,7 +218,10 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
         .unwrap();
     assert_eq!(r.status().as_u16(), 200);
     let (_, series) = app.get_json("/dicom-web/studies").await;
-    let dicom_study = series[0]["0020000D"]["Value"][0].as_str().unwrap().to_owned();
+    let dicom_study = series[0]["0020000D"]["Value"][0]
+        .as_str()
+        .unwrap()
+        .to_owned();
     let (_, s) = app
         .get_json(&format!("/dicom-web/studies/{dicom_study}/series"))
         .await;
@@ -233,13 +254,24 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
         let rule = rule_for(&m, Some(template));
         let Some(need) = rule.role else {
             // the probes stay open
-            let r = ctx.request(&anonymous, method, template).send().await.unwrap();
-            assert!(r.status().is_success() || r.status().as_u16() == 503, "{method} {template}");
+            let r = ctx
+                .request(&anonymous, method, template)
+                .send()
+                .await
+                .unwrap();
+            assert!(
+                r.status().is_success() || r.status().as_u16() == 503,
+                "{method} {template}"
+            );
             continue;
         };
         let op = format!("{method} {template}");
 
-        let r = ctx.request(&anonymous, method, template).send().await.unwrap();
+        let r = ctx
+            .request(&anonymous, method, template)
+            .send()
+            .await
+            .unwrap();
         assert_eq!(r.status().as_u16(), 401, "{op} without a token");
         assert!(r.headers().contains_key("www-authenticate"), "{op}");
         let r = ctx
@@ -250,24 +282,43 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
         assert_eq!(r.status().as_u16(), 401, "{op} with an unknown token");
 
         if let Some(low) = lower(need) {
-            let r = ctx.request(&a[&low], method, template).send().await.unwrap();
+            let r = ctx
+                .request(&a[&low], method, template)
+                .send()
+                .await
+                .unwrap();
             assert_eq!(r.status().as_u16(), 403, "{op} as {low:?}");
         }
 
         if rule.owned.is_some() {
-            let r = ctx.request(&b_admin, method, template).send().await.unwrap();
+            let r = ctx
+                .request(&b_admin, method, template)
+                .send()
+                .await
+                .unwrap();
             assert_eq!(r.status().as_u16(), 404, "{op} by another tenant");
             let v: Value = r.json().await.unwrap();
             assert_eq!(v["type"], "urn:cardiofuse:problem:not-found", "{op}");
         }
 
-        let r = ctx.request(&a[&need], method, template).send().await.unwrap();
+        let r = ctx
+            .request(&a[&need], method, template)
+            .send()
+            .await
+            .unwrap();
         let status = r.status();
         let text = r.text().await.unwrap_or_default();
-        assert!(status.is_success(), "{op} as {need:?} of the owner: {status} {text}");
+        assert!(
+            status.is_success(),
+            "{op} as {need:?} of the owner: {status} {text}"
+        );
         checked += 1;
     }
-    assert_eq!(checked, ops.len() - 2, "every operation but the two probes is guarded");
+    assert_eq!(
+        checked,
+        ops.len() - 2,
+        "every operation but the two probes is guarded"
+    );
 
     // lists show only one's own
     let list = |c: reqwest::Client, path: &str| {
@@ -277,8 +328,14 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
     for path in ["/v1/studies", "/v1/jobs", "/dicom-web/studies"] {
         let mine = list(a[&Role::Reader].clone(), path).await;
         let theirs = list(b_admin.clone(), path).await;
-        assert!(mine.contains(&cta) || mine.contains(&job) || path.starts_with("/dicom"), "{path}: {mine}");
-        assert!(!theirs.contains(&cta) && !theirs.contains(&job), "{path} leaks: {theirs}");
+        assert!(
+            mine.contains(&cta) || mine.contains(&job) || path.starts_with("/dicom"),
+            "{path}: {mine}"
+        );
+        assert!(
+            !theirs.contains(&cta) && !theirs.contains(&job),
+            "{path} leaks: {theirs}"
+        );
         if path.starts_with("/dicom") {
             assert_eq!(theirs.trim(), "[]", "{path}");
         }
@@ -309,10 +366,16 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
         .unwrap();
     let denied = page["items"].as_array().unwrap();
     assert!(denied.len() >= 2 * checked, "{} denied rows", denied.len());
-    assert!(denied.iter().any(|r| r["status"] == 401 && r["actor"] == "-"));
-    assert!(denied.iter().any(|r| r["status"] == 404 && r["tenant"] == "ward-b"));
+    assert!(denied
+        .iter()
+        .any(|r| r["status"] == 401 && r["actor"] == "-"));
+    assert!(denied
+        .iter()
+        .any(|r| r["status"] == 404 && r["tenant"] == "ward-b"));
     let deletes: Value = admin
-        .get(app.url(&format!("/v1/audit?resource={victim_study}&outcome=allowed")))
+        .get(app.url(&format!(
+            "/v1/audit?resource={victim_study}&outcome=allowed"
+        )))
         .send()
         .await
         .unwrap()
@@ -321,7 +384,9 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
         .unwrap();
     let rows = deletes["items"].as_array().unwrap();
     assert!(
-        rows.iter().any(|r| r["action"] == "DELETE /v1/studies/{id}" && r["status"] == 204 && r["tenant"] == "ward-a"),
+        rows.iter().any(|r| r["action"] == "DELETE /v1/studies/{id}"
+            && r["status"] == 204
+            && r["tenant"] == "ward-a"),
         "{deletes:#}"
     );
     app.stop().await;
@@ -330,7 +395,11 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
         .arg(dir.path())
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -344,10 +413,16 @@ async fn tokens_made_by_the_cli_work_until_revoked_and_are_stored_as_hashes() {
             .arg(dir.path())
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         String::from_utf8(out.stdout).unwrap()
     };
-    let stdout = cli(&["tokens", "create", "--tenant", "ward-c", "--role", "reader", "--label", "router"]);
+    let stdout = cli(&[
+        "tokens", "create", "--tenant", "ward-c", "--role", "reader", "--label", "router",
+    ]);
     let lines: Vec<&str> = stdout.lines().collect();
     assert_eq!(lines.len(), 1, "the token alone on stdout: {stdout:?}");
     let secret = lines[0].to_owned();
@@ -358,23 +433,40 @@ async fn tokens_made_by_the_cli_work_until_revoked_and_are_stored_as_hashes() {
     assert_eq!(row["tenant"], "ward-c");
     assert_eq!(row["role"], "reader");
     let db = std::fs::read(dir.path().join("cardiofuse.db")).unwrap();
-    assert!(!db.windows(secret.len()).any(|w| w == secret.as_bytes()), "the secret is not stored");
+    assert!(
+        !db.windows(secret.len()).any(|w| w == secret.as_bytes()),
+        "the secret is not stored"
+    );
 
     let c = client_with(&secret);
     let r = c.get(app.url("/v1/studies")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 200);
     // a reader may not upload
-    let r = c.delete(app.url(&format!("/v1/studies/{}", uuid::Uuid::now_v7()))).send().await.unwrap();
+    let r = c
+        .delete(app.url(&format!("/v1/studies/{}", uuid::Uuid::now_v7())))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 403);
     let id = row["id"].as_str().unwrap();
     cli(&["tokens", "revoke", id]);
     let r = c.get(app.url("/v1/studies")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 401);
     // health probes stay open; the docs take the token as a Basic password (browsers)
-    assert_eq!(reqwest::get(app.url("/healthz")).await.unwrap().status().as_u16(), 200);
+    assert_eq!(
+        reqwest::get(app.url("/healthz"))
+            .await
+            .unwrap()
+            .status()
+            .as_u16(),
+        200
+    );
     let r = reqwest::get(app.url("/openapi.json")).await.unwrap();
     assert_eq!(r.status().as_u16(), 401);
-    assert!(r.headers()["www-authenticate"].to_str().unwrap().starts_with("Basic"));
+    assert!(r.headers()["www-authenticate"]
+        .to_str()
+        .unwrap()
+        .starts_with("Basic"));
     let live = cli(&["tokens", "create", "--tenant", "ward-c", "--role", "reader"]);
     let r = reqwest::Client::new()
         .get(app.url("/openapi.json"))
@@ -384,8 +476,14 @@ async fn tokens_made_by_the_cli_work_until_revoked_and_are_stored_as_hashes() {
         .unwrap();
     assert_eq!(r.status().as_u16(), 200);
     let doc: Value = r.json().await.unwrap();
-    assert_eq!(doc["components"]["securitySchemes"]["bearer"]["scheme"], "bearer");
-    assert_eq!(doc["paths"]["/healthz"]["get"]["security"], serde_json::json!([]));
+    assert_eq!(
+        doc["components"]["securitySchemes"]["bearer"]["scheme"],
+        "bearer"
+    );
+    assert_eq!(
+        doc["paths"]["/healthz"]["get"]["security"],
+        serde_json::json!([])
+    );
     app.stop().await;
 }
 
@@ -405,13 +503,23 @@ async fn idempotency_keys_are_scoped_per_tenant() {
             .json(&body)
             .send()
     };
-    let ra: Value = submit(&a, scanner_job(&a_cta, &a_spect)).await.unwrap().json().await.unwrap();
+    let ra: Value = submit(&a, scanner_job(&a_cta, &a_spect))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     // the same key in another tenant is another job, not A's (nor a 422)
     let rb = submit(&b, scanner_job(&b_cta, &b_spect)).await.unwrap();
     assert_eq!(rb.status().as_u16(), 202);
     let rb: Value = rb.json().await.unwrap();
     assert_ne!(ra["id"], rb["id"]);
-    let again: Value = submit(&b, scanner_job(&b_cta, &b_spect)).await.unwrap().json().await.unwrap();
+    let again: Value = submit(&b, scanner_job(&b_cta, &b_spect))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(again["id"], rb["id"]);
     app.stop().await;
 }
@@ -426,10 +534,18 @@ async fn deleting_a_study_deletes_the_finished_jobs_made_from_it_with_their_file
     app.wait_for_state(&job, "succeeded").await;
     let artifacts = dir.path().join("jobs").join(&job).join("artifacts");
     assert!(artifacts.join("spect_on_cta.nii.gz").exists());
-    let r = app.client.delete(app.url(&format!("/v1/studies/{spect}"))).send().await.unwrap();
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/studies/{spect}")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 204);
     assert!(!dir.path().join("studies").join(&spect).exists());
-    assert!(!dir.path().join("jobs").join(&job).exists(), "the fused volume went with its source");
+    assert!(
+        !dir.path().join("jobs").join(&job).exists(),
+        "the fused volume went with its source"
+    );
     assert_eq!(app.get_json(&format!("/v1/jobs/{job}")).await.0, 404);
     // the other study of the pair is untouched
     assert_eq!(app.get_json(&format!("/v1/studies/{cta}")).await.0, 200);
@@ -444,9 +560,19 @@ async fn deleting_a_study_deletes_the_finished_jobs_made_from_it_with_their_file
     app2.client = client;
     let spect2 = app2.upload_ok(nifti_gz(&spect_volume()), "NM").await;
     let queued = app2.submit_ok(&scanner_job(&cta, &spect2)).await;
-    let r = app2.client.delete(app2.url(&format!("/v1/studies/{cta}"))).send().await.unwrap();
+    let r = app2
+        .client
+        .delete(app2.url(&format!("/v1/studies/{cta}")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 409);
-    let r = app2.client.delete(app2.url(&format!("/v1/jobs/{queued}"))).send().await.unwrap();
+    let r = app2
+        .client
+        .delete(app2.url(&format!("/v1/jobs/{queued}")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 409);
     app2.stop().await;
 }
@@ -459,7 +585,11 @@ async fn raw_inputs_are_deleted_once_decoded_unless_kept() {
         let id = app.upload_ok(nifti_gz(&cta_volume()), "CT").await;
         let study = dir.path().join("studies").join(&id);
         assert!(study.join("volume.nii.gz").exists());
-        assert_eq!(study.join("input-0000").exists(), keep, "keep_raw_inputs = {keep}");
+        assert_eq!(
+            study.join("input-0000").exists(),
+            keep,
+            "keep_raw_inputs = {keep}"
+        );
         // the study still serves its volume
         assert_eq!(app.get_json(&format!("/v1/studies/{id}")).await.0, 200);
         app.stop().await;
@@ -504,11 +634,19 @@ async fn retention_purges_old_studies_and_jobs_with_their_files() {
     }
     for id in [&old_cta, &old_spect] {
         assert_eq!(app.get_json(&format!("/v1/studies/{id}")).await.0, 404);
-        assert!(!dir.path().join("studies").join(id).exists(), "{id} files remain");
+        assert!(
+            !dir.path().join("studies").join(id).exists(),
+            "{id} files remain"
+        );
     }
     assert_eq!(app.get_json(&format!("/v1/jobs/{old_job}")).await.0, 404);
     assert!(!dir.path().join("jobs").join(&old_job).exists());
     assert_eq!(app.get_json(&format!("/v1/studies/{fresh}")).await.0, 200);
-    assert!(dir.path().join("studies").join(&fresh).join("volume.nii.gz").exists());
+    assert!(dir
+        .path()
+        .join("studies")
+        .join(&fresh)
+        .join("volume.nii.gz")
+        .exists());
     app.stop().await;
 }

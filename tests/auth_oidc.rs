@@ -17,7 +17,9 @@ const ISSUER: &str = "https://idp.hospital.test/realms/cardio";
 const AUDIENCE: &str = "cardiofuse";
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oidc").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/oidc")
+        .join(name)
 }
 
 fn now() -> i64 {
@@ -74,32 +76,105 @@ async fn jwts_are_validated_against_the_providers_keys() {
     })
     .await;
     let ok = claims("ward-a", &["reader"]);
-    assert_eq!(status(&app, &sign(Algorithm::RS256, "rsa1.pem", "rsa-1", &ok), "/v1/studies").await, 200);
-    assert_eq!(status(&app, &sign(Algorithm::ES256, "ec1.pem", "ec-1", &ok), "/v1/studies").await, 200);
+    assert_eq!(
+        status(
+            &app,
+            &sign(Algorithm::RS256, "rsa1.pem", "rsa-1", &ok),
+            "/v1/studies"
+        )
+        .await,
+        200
+    );
+    assert_eq!(
+        status(
+            &app,
+            &sign(Algorithm::ES256, "ec1.pem", "ec-1", &ok),
+            "/v1/studies"
+        )
+        .await,
+        200
+    );
 
     let with = |k: &str, v: Value| {
         let mut c = ok.clone();
         c[k] = v;
         sign(Algorithm::RS256, "rsa1.pem", "rsa-1", &c)
     };
-    assert_eq!(status(&app, &with("exp", json!(now() - 120)), "/v1/studies").await, 401, "expired");
-    assert_eq!(status(&app, &with("exp", json!(now() - 20)), "/v1/studies").await, 200, "within the skew");
-    assert_eq!(status(&app, &with("nbf", json!(now() + 300)), "/v1/studies").await, 401, "not yet valid");
-    assert_eq!(status(&app, &with("aud", json!("another-api")), "/v1/studies").await, 401, "wrong audience");
-    assert_eq!(status(&app, &with("iss", json!("https://evil.test")), "/v1/studies").await, 401, "wrong issuer");
-    assert_eq!(status(&app, &with("tenant", json!(null)), "/v1/studies").await, 401, "no tenant claim");
-    assert_eq!(status(&app, &with("roles", json!(["nurse"])), "/v1/studies").await, 401, "no known role");
+    assert_eq!(
+        status(&app, &with("exp", json!(now() - 120)), "/v1/studies").await,
+        401,
+        "expired"
+    );
+    assert_eq!(
+        status(&app, &with("exp", json!(now() - 20)), "/v1/studies").await,
+        200,
+        "within the skew"
+    );
+    assert_eq!(
+        status(&app, &with("nbf", json!(now() + 300)), "/v1/studies").await,
+        401,
+        "not yet valid"
+    );
+    assert_eq!(
+        status(&app, &with("aud", json!("another-api")), "/v1/studies").await,
+        401,
+        "wrong audience"
+    );
+    assert_eq!(
+        status(
+            &app,
+            &with("iss", json!("https://evil.test")),
+            "/v1/studies"
+        )
+        .await,
+        401,
+        "wrong issuer"
+    );
+    assert_eq!(
+        status(&app, &with("tenant", json!(null)), "/v1/studies").await,
+        401,
+        "no tenant claim"
+    );
+    assert_eq!(
+        status(&app, &with("roles", json!(["nurse"])), "/v1/studies").await,
+        401,
+        "no known role"
+    );
     let mut no_exp = ok.clone();
     no_exp.as_object_mut().unwrap().remove("exp");
-    assert_eq!(status(&app, &sign(Algorithm::RS256, "rsa1.pem", "rsa-1", &no_exp), "/v1/studies").await, 401, "no exp");
+    assert_eq!(
+        status(
+            &app,
+            &sign(Algorithm::RS256, "rsa1.pem", "rsa-1", &no_exp),
+            "/v1/studies"
+        )
+        .await,
+        401,
+        "no exp"
+    );
 
     // signed by another key under a known kid
-    assert_eq!(status(&app, &sign(Algorithm::RS256, "rsa2.pem", "rsa-1", &ok), "/v1/studies").await, 401, "wrong key");
+    assert_eq!(
+        status(
+            &app,
+            &sign(Algorithm::RS256, "rsa2.pem", "rsa-1", &ok),
+            "/v1/studies"
+        )
+        .await,
+        401,
+        "wrong key"
+    );
     // alg none, and HMAC keyed with the public key (the classic confusion)
     let header = json!({"alg": "none", "typ": "JWT", "kid": "rsa-1"});
     let unsigned = format!("{}.{}.", b64(&header), b64(&ok));
-    assert_eq!(status(&app, &unsigned, "/v1/studies").await, 401, "alg none");
-    let jwk: Value = serde_json::from_str(&std::fs::read_to_string(fixture("jwks_initial.json")).unwrap()).unwrap();
+    assert_eq!(
+        status(&app, &unsigned, "/v1/studies").await,
+        401,
+        "alg none"
+    );
+    let jwk: Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture("jwks_initial.json")).unwrap())
+            .unwrap();
     let secret = jwk["keys"][0]["n"].as_str().unwrap();
     let mut h = Header::new(Algorithm::HS256);
     h.kid = Some("rsa-1".into());
@@ -110,16 +185,41 @@ async fn jwts_are_validated_against_the_providers_keys() {
     // the provider rotates: a token under the new kid fails until the JWKS has it,
     // then succeeds without a restart (unknown kid refreshes the cache)
     let rotated = sign(Algorithm::RS256, "rsa2.pem", "rsa-2", &ok);
-    assert_eq!(status(&app, &rotated, "/v1/studies").await, 401, "kid not published yet");
+    assert_eq!(
+        status(&app, &rotated, "/v1/studies").await,
+        401,
+        "kid not published yet"
+    );
     std::fs::copy(fixture("jwks_rotated.json"), &jwks).unwrap();
-    assert_eq!(status(&app, &rotated, "/v1/studies").await, 200, "rotated key picked up");
+    assert_eq!(
+        status(&app, &rotated, "/v1/studies").await,
+        200,
+        "rotated key picked up"
+    );
 
     // the role claim decides what the caller may do
     let reader = sign(Algorithm::RS256, "rsa1.pem", "rsa-1", &ok);
-    let r = app.client.delete(app.url(&format!("/v1/jobs/{}", uuid::Uuid::now_v7()))).bearer_auth(&reader).send().await.unwrap();
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/jobs/{}", uuid::Uuid::now_v7())))
+        .bearer_auth(&reader)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 403);
-    let submitter = sign(Algorithm::RS256, "rsa1.pem", "rsa-1", &claims("ward-a", &["reader", "submitter"]));
-    let r = app.client.delete(app.url(&format!("/v1/jobs/{}", uuid::Uuid::now_v7()))).bearer_auth(&submitter).send().await.unwrap();
+    let submitter = sign(
+        Algorithm::RS256,
+        "rsa1.pem",
+        "rsa-1",
+        &claims("ward-a", &["reader", "submitter"]),
+    );
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/jobs/{}", uuid::Uuid::now_v7())))
+        .bearer_auth(&submitter)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 404);
     app.stop().await;
 }
@@ -127,7 +227,8 @@ async fn jwts_are_validated_against_the_providers_keys() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_real_mock_provider_is_found_by_discovery_and_its_tokens_accepted() {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/oidc/mock_provider.mjs");
-    let installed = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/oidc/node_modules/oauth2-mock-server");
+    let installed =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/oidc/node_modules/oauth2-mock-server");
     if !installed.exists() || Command::new("node").arg("--version").output().is_err() {
         eprintln!("SKIP: node or tests/oidc/node_modules missing; run scripts/setup.sh");
         return;
@@ -154,7 +255,9 @@ async fn a_real_mock_provider_is_found_by_discovery_and_its_tokens_accepted() {
     .await;
     let token = |aud: &str, roles: &str| {
         // every value is URL-safe as written: no encoding needed
-        let body = format!("grant_type=client_credentials&aud={aud}&sub=alice&tenant=ward-a&roles={roles}");
+        let body = format!(
+            "grant_type=client_credentials&aud={aud}&sub=alice&tenant=ward-a&roles={roles}"
+        );
         let url = format!("{issuer}/token");
         async move {
             let v: Value = reqwest::Client::new()
@@ -176,14 +279,42 @@ async fn a_real_mock_provider_is_found_by_discovery_and_its_tokens_accepted() {
         "file",
         reqwest::multipart::Part::bytes(nifti_gz(&cta_volume())).file_name("c.nii.gz"),
     );
-    let r = app.client.post(app.url("/v1/studies")).bearer_auth(&t).multipart(form).send().await.unwrap();
+    let r = app
+        .client
+        .post(app.url("/v1/studies"))
+        .bearer_auth(&t)
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 201);
-    assert_eq!(status(&app, &token("another-api", "submitter").await, "/v1/studies").await, 401);
+    assert_eq!(
+        status(
+            &app,
+            &token("another-api", "submitter").await,
+            "/v1/studies"
+        )
+        .await,
+        401
+    );
     // the audit row names the provider's subject and the claimed tenant
     let admin = token(AUDIENCE, "admin").await;
-    let all: Value = app.client.get(app.url("/v1/audit?action=POST")).bearer_auth(&admin).send().await.unwrap().json().await.unwrap();
+    let all: Value = app
+        .client
+        .get(app.url("/v1/audit?action=POST"))
+        .bearer_auth(&admin)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert!(
-        all["items"].as_array().unwrap().iter().any(|r| r["actor"] == "oidc:alice" && r["tenant"] == "ward-a" && r["status"] == 201),
+        all["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|r| r["actor"] == "oidc:alice" && r["tenant"] == "ward-a" && r["status"] == 201),
         "{all:#}"
     );
     app.stop().await;

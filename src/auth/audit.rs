@@ -249,9 +249,10 @@ pub async fn verify(store: &Store) -> Result<VerifyReport, StoreError> {
             client: r.client.clone(),
         };
         if row_hash(&r.prev_hash, r.seq, &entry) != r.hash {
-            report
-                .problems
-                .push((r.seq, "the row's content does not match its hash (edited)".into()));
+            report.problems.push((
+                r.seq,
+                "the row's content does not match its hash (edited)".into(),
+            ));
         }
         report.head = r.hash;
         last_seq = r.seq;
@@ -390,7 +391,10 @@ mod tests {
         )
         .await
         .unwrap();
-        assert_eq!(next.iter().map(|r| r.seq).collect::<Vec<_>>(), vec![3, 2, 1]);
+        assert_eq!(
+            next.iter().map(|r| r.seq).collect::<Vec<_>>(),
+            vec![3, 2, 1]
+        );
         let one = list(
             &store,
             &AuditFilter {

@@ -107,9 +107,15 @@ pub fn run_tokens(cmd: TokensCommand) -> anyhow::Result<()> {
                 label,
             } => {
                 let store = store.open().await?;
-                let (rec, token) =
-                    tokens::create(&store, &cli_actor(), &tenant, role, label.as_deref(), now_ms())
-                        .await?;
+                let (rec, token) = tokens::create(
+                    &store,
+                    &cli_actor(),
+                    &tenant,
+                    role,
+                    label.as_deref(),
+                    now_ms(),
+                )
+                .await?;
                 // the secret alone on stdout (scripts capture it); the rest on stderr
                 println!("{token}");
                 eprintln!(

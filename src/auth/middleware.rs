@@ -132,7 +132,11 @@ async fn authenticate(state: &AppState, credential: Option<String>) -> Result<Pr
 }
 
 /// The tenant owning the study or job `id`, if it exists.
-async fn owner(store: &Store, what: Owned, id: &str) -> Result<Option<String>, crate::store::StoreError> {
+async fn owner(
+    store: &Store,
+    what: Owned,
+    id: &str,
+) -> Result<Option<String>, crate::store::StoreError> {
     let sql = match what {
         Owned::Study => {
             "SELECT tenant FROM studies WHERE id = ?1 UNION ALL SELECT tenant FROM study_imports WHERE id = ?1 LIMIT 1"
@@ -158,8 +162,10 @@ fn unauthorized(detail: &str, docs: bool) -> Response {
     } else {
         r#"Bearer realm="cardiofuse""#
     };
-    r.headers_mut()
-        .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static(challenge));
+    r.headers_mut().insert(
+        header::WWW_AUTHENTICATE,
+        HeaderValue::from_static(challenge),
+    );
     r
 }
 
@@ -254,9 +260,12 @@ pub async fn guard(State(state): State<AppState>, mut req: Request, next: Next) 
         } else {
             "allowed"
         };
-        if let Err(e) = audit::record(&state.store, &ctx.entry(Some(&principal), outcome, status)).await {
+        if let Err(e) =
+            audit::record(&state.store, &ctx.entry(Some(&principal), outcome, status)).await
+        {
             // fail closed: patient data is not handed out unaudited
-            return AppError::internal(format!("writing the audit row failed: {e}")).into_response();
+            return AppError::internal(format!("writing the audit row failed: {e}"))
+                .into_response();
         }
     }
     response
@@ -275,8 +284,14 @@ mod tests {
 
     #[test]
     fn bearer_everywhere_basic_only_on_the_docs() {
-        assert_eq!(credential(&req("Bearer abc"), false).as_deref(), Some("abc"));
-        assert_eq!(credential(&req("bearer abc "), true).as_deref(), Some("abc"));
+        assert_eq!(
+            credential(&req("Bearer abc"), false).as_deref(),
+            Some("abc")
+        );
+        assert_eq!(
+            credential(&req("bearer abc "), true).as_deref(),
+            Some("abc")
+        );
         // "user:cf_x"
         let basic = format!(
             "Basic {}",

@@ -108,8 +108,7 @@ impl Principal {
 pub fn check_tenant(t: &str) -> Result<(), String> {
     let ok = !t.is_empty()
         && t.len() <= 64
-        && t
-            .bytes()
+        && t.bytes()
             .all(|b| b.is_ascii_alphanumeric() || b == b'.' || b == b'_' || b == b'-');
     if ok {
         Ok(())

@@ -134,9 +134,12 @@ impl OidcVerifier {
                         "the discovery document at {url} names another issuer"
                     )));
                 }
-                let jwks = doc.get("jwks_uri").and_then(|v| v.as_str()).ok_or_else(|| {
-                    OidcError::Keys(format!("the discovery document at {url} has no jwks_uri"))
-                })?;
+                let jwks = doc
+                    .get("jwks_uri")
+                    .and_then(|v| v.as_str())
+                    .ok_or_else(|| {
+                        OidcError::Keys(format!("the discovery document at {url} has no jwks_uri"))
+                    })?;
                 self.get_json(jwks).await?
             }
         };
@@ -193,8 +196,8 @@ impl OidcVerifier {
     /// # Errors
     /// [`OidcError`] saying why it was refused.
     pub async fn verify(&self, token: &str) -> Result<Principal, OidcError> {
-        let header = jsonwebtoken::decode_header(token)
-            .map_err(|e| OidcError::Malformed(e.to_string()))?;
+        let header =
+            jsonwebtoken::decode_header(token).map_err(|e| OidcError::Malformed(e.to_string()))?;
         if !matches!(header.alg, Algorithm::RS256 | Algorithm::ES256) {
             return Err(OidcError::Algorithm(format!("{:?}", header.alg)));
         }

@@ -42,8 +42,24 @@ use Role::{Admin, Reader, Submitter};
 
 /// `(method, route template, rule)` for every route.
 pub const RULES: &[(&str, &str, Rule)] = &[
-    ("GET", "/healthz", Rule { role: None, audited: false, owned: None }),
-    ("GET", "/readyz", Rule { role: None, audited: false, owned: None }),
+    (
+        "GET",
+        "/healthz",
+        Rule {
+            role: None,
+            audited: false,
+            owned: None,
+        },
+    ),
+    (
+        "GET",
+        "/readyz",
+        Rule {
+            role: None,
+            audited: false,
+            owned: None,
+        },
+    ),
     ("GET", "/metrics", rule(Admin, false, None)),
     ("GET", "/v1/methods", rule(Reader, false, None)),
     ("GET", "/openapi.json", rule(Reader, false, None)),
@@ -53,22 +69,58 @@ pub const RULES: &[(&str, &str, Rule)] = &[
     ("POST", "/v1/studies", rule(Submitter, true, None)),
     ("GET", "/v1/studies", rule(Reader, true, None)),
     ("GET", "/v1/studies/{id}", rule(Reader, true, Some(Study))),
-    ("DELETE", "/v1/studies/{id}", rule(Submitter, true, Some(Study))),
-    ("GET", "/v1/studies/{id}/volume", rule(Reader, true, Some(Study))),
+    (
+        "DELETE",
+        "/v1/studies/{id}",
+        rule(Submitter, true, Some(Study)),
+    ),
+    (
+        "GET",
+        "/v1/studies/{id}/volume",
+        rule(Reader, true, Some(Study)),
+    ),
     ("POST", "/v1/jobs", rule(Submitter, true, None)),
     ("GET", "/v1/jobs", rule(Reader, true, None)),
     ("GET", "/v1/jobs/{id}", rule(Reader, true, Some(Job))),
     ("DELETE", "/v1/jobs/{id}", rule(Submitter, true, Some(Job))),
-    ("POST", "/v1/jobs/{id}/cancel", rule(Submitter, true, Some(Job))),
+    (
+        "POST",
+        "/v1/jobs/{id}/cancel",
+        rule(Submitter, true, Some(Job)),
+    ),
     ("GET", "/v1/jobs/{id}/events", rule(Reader, true, Some(Job))),
-    ("GET", "/v1/jobs/{id}/artifacts", rule(Reader, true, Some(Job))),
-    ("GET", "/v1/jobs/{id}/artifacts/{name}", rule(Reader, true, Some(Job))),
-    ("GET", "/v1/jobs/{id}/delivery", rule(Reader, true, Some(Job))),
-    ("POST", "/v1/jobs/{id}/deliver", rule(Submitter, true, Some(Job))),
+    (
+        "GET",
+        "/v1/jobs/{id}/artifacts",
+        rule(Reader, true, Some(Job)),
+    ),
+    (
+        "GET",
+        "/v1/jobs/{id}/artifacts/{name}",
+        rule(Reader, true, Some(Job)),
+    ),
+    (
+        "GET",
+        "/v1/jobs/{id}/delivery",
+        rule(Reader, true, Some(Job)),
+    ),
+    (
+        "POST",
+        "/v1/jobs/{id}/deliver",
+        rule(Submitter, true, Some(Job)),
+    ),
     ("POST", "/dicom-web/studies", rule(Submitter, true, None)),
     ("GET", "/dicom-web/studies", rule(Reader, true, None)),
-    ("POST", "/dicom-web/studies/{study}", rule(Submitter, true, None)),
-    ("GET", "/dicom-web/studies/{study}/series", rule(Reader, true, None)),
+    (
+        "POST",
+        "/dicom-web/studies/{study}",
+        rule(Submitter, true, None),
+    ),
+    (
+        "GET",
+        "/dicom-web/studies/{study}/series",
+        rule(Reader, true, None),
+    ),
     (
         "GET",
         "/dicom-web/studies/{study}/series/{series}/instances",
@@ -137,10 +189,17 @@ mod tests {
     #[test]
     fn only_health_probes_are_public() {
         for (m, p, r) in RULES {
-            assert_eq!(r.role.is_none(), *p == "/healthz" || *p == "/readyz", "{m} {p}");
+            assert_eq!(
+                r.role.is_none(),
+                *p == "/healthz" || *p == "/readyz",
+                "{m} {p}"
+            );
         }
         assert_eq!(rule_for(&Method::GET, Some("/nope")).role, Some(Admin));
-        assert_eq!(rule_for(&Method::GET, Some("/ui/assets/{*path}")).role, None);
+        assert_eq!(
+            rule_for(&Method::GET, Some("/ui/assets/{*path}")).role,
+            None
+        );
         assert_eq!(rule_for(&Method::GET, None).role, Some(Reader));
     }
 }

@@ -134,7 +134,11 @@ pub async fn create(
     .execute(&mut *tx)
     .await
     .map_err(StoreError::from)?;
-    audit::append(&mut tx, &token_audit(actor, tenant, "CLI tokens create", id, now)).await?;
+    audit::append(
+        &mut tx,
+        &token_audit(actor, tenant, "CLI tokens create", id, now),
+    )
+    .await?;
     tx.commit().await.map_err(StoreError::from)?;
     let record = TokenRecord {
         id,
@@ -177,7 +181,11 @@ pub async fn revoke(store: &Store, actor: &str, id: Uuid, now: i64) -> Result<bo
     let Some(tenant) = tenant else {
         return Ok(false);
     };
-    audit::append(&mut tx, &token_audit(actor, &tenant, "CLI tokens revoke", id, now)).await?;
+    audit::append(
+        &mut tx,
+        &token_audit(actor, &tenant, "CLI tokens revoke", id, now),
+    )
+    .await?;
     tx.commit().await?;
     Ok(true)
 }
@@ -218,10 +226,19 @@ mod tests {
     #[tokio::test]
     async fn a_revoked_token_no_longer_authenticates() {
         let dir = tempfile::tempdir().unwrap();
-        let store = Store::open(dir.path(), &dir.path().join("db")).await.unwrap();
-        let (rec, secret) = create(&store, "cli:test", "ward-1", Role::Reader, Some("router"), 1)
+        let store = Store::open(dir.path(), &dir.path().join("db"))
             .await
             .unwrap();
+        let (rec, secret) = create(
+            &store,
+            "cli:test",
+            "ward-1",
+            Role::Reader,
+            Some("router"),
+            1,
+        )
+        .await
+        .unwrap();
         assert_eq!(lookup(&store, &secret).await.unwrap().unwrap().id, rec.id);
         assert!(lookup(&store, "cf_guess").await.unwrap().is_none());
         assert!(revoke(&store, "cli:test", rec.id, 2).await.unwrap());

@@ -222,8 +222,8 @@ impl Application {
             self.router
                 .into_make_service_with_connect_info::<std::net::SocketAddr>(),
         )
-            .with_graceful_shutdown(async move { serve_token.cancelled().await })
-            .await;
+        .with_graceful_shutdown(async move { serve_token.cancelled().await })
+        .await;
         tracing::info!("stopped accepting requests; stopping workers");
         self.state
             .jobs

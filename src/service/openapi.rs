@@ -43,7 +43,9 @@ struct Security;
 impl utoipa::Modify for Security {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
         use utoipa::openapi::path::Operation;
-        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme};
+        use utoipa::openapi::security::{
+            HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme,
+        };
         use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
         let components = openapi.components.get_or_insert_with(Default::default);
         components.add_security_scheme(
@@ -64,15 +66,20 @@ of the configured issuer (RS256/ES256, with the tenant and role claims). Not nee
                 .description(what)
                 .content(
                     super::error::PROBLEM_JSON,
-                    ContentBuilder::new().schema(Some(Ref::from_schema_name("Problem"))).build(),
+                    ContentBuilder::new()
+                        .schema(Some(Ref::from_schema_name("Problem")))
+                        .build(),
                 )
                 .build()
         };
         let guard = |op: &mut Operation| {
             op.security = Some(vec![SecurityRequirement::new(BEARER, Vec::<String>::new())]);
-            op.responses.responses.entry("401".into()).or_insert_with(|| {
-                problem("No valid credentials (with `WWW-Authenticate`)").into()
-            });
+            op.responses
+                .responses
+                .entry("401".into())
+                .or_insert_with(|| {
+                    problem("No valid credentials (with `WWW-Authenticate`)").into()
+                });
             op.responses
                 .responses
                 .entry("403".into())

@@ -74,7 +74,11 @@ pub async fn purge_once(
             remove_dirs(vec![layout.job_dir(id)]).await?;
             audit::record(
                 &state.store,
-                &purge_audit("PURGE job", format!("/v1/jobs/{id}"), &tenant.unwrap_or_default()),
+                &purge_audit(
+                    "PURGE job",
+                    format!("/v1/jobs/{id}"),
+                    &tenant.unwrap_or_default(),
+                ),
             )
             .await?;
             purged.jobs += 1;
@@ -93,10 +97,19 @@ pub async fn run_retention(state: AppState) {
     loop {
         match purge_once(&state, days, now_ms()).await {
             Ok(p) if p != Purged::default() => {
-                tracing::info!(studies = p.studies, jobs = p.jobs, imports = p.imports, days, "retention purge")
+                tracing::info!(
+                    studies = p.studies,
+                    jobs = p.jobs,
+                    imports = p.imports,
+                    days,
+                    "retention purge"
+                )
             }
             Ok(_) => {}
-            Err(e) => tracing::error!(status = e.status().as_u16(), "retention purge failed; retrying next pass"),
+            Err(e) => tracing::error!(
+                status = e.status().as_u16(),
+                "retention purge failed; retrying next pass"
+            ),
         }
         tokio::select! {
             _ = tokio::time::sleep(PASS_INTERVAL) => {}

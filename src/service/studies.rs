@@ -7,16 +7,16 @@ use super::dto::{
 use super::error::{AppError, Problem};
 use super::files::serve_file;
 use super::AppState;
+use crate::auth::Principal;
 use crate::imaging::{self, LoadOptions, StudyFormat};
 use crate::store::blobs::{fsync_dir, sha256_file, StagedFile, STUDY_VOLUME};
 use crate::store::clock::now_ms;
 use crate::store::pacs::InstanceRecord;
 use crate::store::studies::{DeleteStudy, Modality, StudyRecord};
-use crate::auth::Principal;
 use axum::extract::{Multipart, Path, Query, State};
-use axum::Extension;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::Extension;
 use axum::Json;
 use sha2::{Digest, Sha256};
 use std::path::{Path as FsPath, PathBuf};

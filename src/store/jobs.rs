@@ -345,8 +345,8 @@ async fn study_modality(
         sqlx::query_scalar("SELECT modality FROM studies WHERE id = ?1 AND tenant = ?2")
             .bind(id.to_string())
             .bind(tenant)
-        .fetch_optional(&mut **tx)
-        .await?;
+            .fetch_optional(&mut **tx)
+            .await?;
     Ok(m.as_deref().and_then(Modality::parse))
 }
 

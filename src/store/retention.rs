@@ -67,10 +67,11 @@ impl Store {
     /// # Errors
     /// [`StoreError::Database`].
     pub async fn delete_failed_imports_before(&self, cutoff: i64) -> Result<u64, StoreError> {
-        let done = sqlx::query("DELETE FROM study_imports WHERE state = 'failed' AND updated_at < ?1")
-            .bind(cutoff)
-            .execute(self.writer())
-            .await?;
+        let done =
+            sqlx::query("DELETE FROM study_imports WHERE state = 'failed' AND updated_at < ?1")
+                .bind(cutoff)
+                .execute(self.writer())
+                .await?;
         Ok(done.rows_affected())
     }
 

@@ -233,7 +233,9 @@ impl Store {
             .await?;
         tx.commit().await?;
         Ok(DeleteStudy::Deleted(
-            jobs.iter().filter_map(|j| Uuid::parse_str(j).ok()).collect(),
+            jobs.iter()
+                .filter_map(|j| Uuid::parse_str(j).ok())
+                .collect(),
         ))
     }
 

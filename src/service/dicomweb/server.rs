@@ -9,9 +9,9 @@
 
 use super::{attr, attr_str, identify_dicom_part, is_dicom_part, read_related, related_boundary};
 use super::{MultipartError, DICOM_JSON};
+use crate::auth::Principal;
 use crate::service::error::{AppError, Problem};
 use crate::service::studies::{ingest_staged, Ingest};
-use crate::auth::Principal;
 use crate::service::AppState;
 use crate::store::pacs::InstanceRecord;
 use crate::store::studies::Modality;
