@@ -135,6 +135,10 @@ pub struct Config {
     /// Authentication, tenants, the audit trail and raw-input retention (docs/security.md).
     #[command(flatten)]
     pub auth: crate::auth::AuthSettings,
+
+    /// Per-tenant quotas (docs/security.md).
+    #[command(flatten)]
+    pub quotas: crate::auth::quota::QuotaSettings,
 }
 
 /// A setting combination that cannot work; the message names the flags.

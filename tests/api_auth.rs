@@ -625,13 +625,8 @@ async fn retention_purges_old_studies_and_jobs_with_their_files() {
         }
         c.close().await.unwrap();
     }
+    // the first pass runs before the server answers
     let app = TestApp::start_in(dir.path(), |c| c.auth.retention_days = 30).await;
-    for _ in 0..400 {
-        if app.get_json(&format!("/v1/studies/{old_cta}")).await.0 == 404 {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(25)).await;
-    }
     for id in [&old_cta, &old_spect] {
         assert_eq!(app.get_json(&format!("/v1/studies/{id}")).await.0, 404);
         assert!(
@@ -648,5 +643,82 @@ async fn retention_purges_old_studies_and_jobs_with_their_files() {
         .join(&fresh)
         .join("volume.nii.gz")
         .exists());
+    app.stop().await;
+}
+
+async fn expect_429(r: reqwest::Response) {
+    assert_eq!(r.status().as_u16(), 429);
+    let wait: u64 = r.headers()["retry-after"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(wait >= 1);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["type"], "urn:cardiofuse:problem:quota-exceeded");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn quotas_answer_429_with_retry_after_per_tenant_and_admins_see_usage() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut app = TestApp::start_in(dir.path(), |c| {
+        c.auth.mode = AuthMode::Static;
+        c.max_concurrent_jobs = 0;
+        c.quotas.quota_queued_jobs = 1;
+        c.quotas.quota_uploads_per_minute = 3;
+    })
+    .await;
+    let a = client_with(&token(dir.path(), "ward-a", Role::Submitter).await);
+    let b = client_with(&token(dir.path(), "ward-b", Role::Submitter).await);
+    let admin = client_with(&token(dir.path(), "ops", Role::Admin).await);
+    app.client = a.clone();
+    let (cta, spect) = app.upload_pair().await;
+    app.submit_ok(&scanner_job(&cta, &spect)).await;
+    // a second queued job is over ward-a's quota of one
+    expect_429(app.submit(&scanner_job(&cta, &spect), None).await).await;
+    // the third upload of the minute passes, the fourth does not; ward-b is unaffected
+    app.upload_ok(nifti_gz(&cta_volume()), "CT").await;
+    expect_429(app.upload(nifti_gz(&cta_volume()), "CT", "c.nii.gz").await).await;
+    app.client = b.clone();
+    let (b_cta, b_spect) = app.upload_pair().await;
+    app.submit_ok(&scanner_job(&b_cta, &b_spect)).await;
+    let usage: Value = admin
+        .get(app.url("/v1/admin/usage"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(usage["quotas"]["quota_queued_jobs"], 1);
+    let wa = usage["tenants"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["tenant"] == "ward-a")
+        .unwrap();
+    assert_eq!(wa["studies"], 3);
+    assert_eq!(wa["jobs_queued"], 1);
+    assert!(wa["study_bytes"].as_i64().unwrap() > 0);
+    app.stop().await;
+
+    // stored bytes: at or above the quota, uploads are refused until something is deleted
+    let dir = tempfile::tempdir().unwrap();
+    let mut app = TestApp::start_in(dir.path(), |c| {
+        c.auth.mode = AuthMode::Static;
+        c.quotas.quota_stored_bytes = 1;
+    })
+    .await;
+    app.client = client_with(&token(dir.path(), "ward-a", Role::Submitter).await);
+    let first = app.upload_ok(nifti_gz(&cta_volume()), "CT").await;
+    expect_429(app.upload(nifti_gz(&cta_volume()), "CT", "c.nii.gz").await).await;
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/studies/{first}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 204);
+    app.upload_ok(nifti_gz(&cta_volume()), "CT").await;
     app.stop().await;
 }

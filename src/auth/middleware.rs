@@ -175,6 +175,53 @@ async fn audit_refusal(state: &AppState, entry: AuditEntry) {
     }
 }
 
+/// The 429 of an upload over its tenant's stored-bytes or upload-rate quota.
+async fn upload_quota(
+    state: &AppState,
+    p: &Principal,
+    method: &axum::http::Method,
+    template: Option<&str>,
+) -> Option<Response> {
+    let upload = method == axum::http::Method::POST
+        && matches!(
+            template,
+            Some("/v1/studies" | "/dicom-web/studies" | "/dicom-web/studies/{study}")
+        );
+    if !upload {
+        return None;
+    }
+    let q = &state.config.quotas;
+    if q.quota_stored_bytes > 0 {
+        match state.store.tenant_stored_bytes(&p.tenant).await {
+            Ok(used) if used >= q.quota_stored_bytes => {
+                return Some(super::quota::too_many(
+                    format!(
+                        "the tenant holds {used} bytes, its quota is {} (--quota-stored-bytes); delete studies or jobs",
+                        q.quota_stored_bytes
+                    ),
+                    std::time::Duration::from_secs(3600),
+                ))
+            }
+            Ok(_) => {}
+            Err(e) => return Some(AppError::from(e).into_response()),
+        }
+    }
+    if let Err(wait) = state.upload_rate.take(
+        &p.tenant,
+        q.quota_uploads_per_minute,
+        std::time::Instant::now(),
+    ) {
+        return Some(super::quota::too_many(
+            format!(
+                "the tenant may start {} uploads a minute (--quota-uploads-per-minute)",
+                q.quota_uploads_per_minute
+            ),
+            wait,
+        ));
+    }
+    None
+}
+
 /// The middleware (see the module docs).
 pub async fn guard(State(state): State<AppState>, mut req: Request, next: Next) -> Response {
     let template = req
@@ -250,6 +297,15 @@ pub async fn guard(State(state): State<AppState>, mut req: Request, next: Next) 
                 Err(e) => return AppError::from(e).into_response(),
             }
         }
+    }
+    if let Some(refused) = upload_quota(&state, &principal, req.method(), template.as_deref()).await
+    {
+        audit_refusal(
+            &state,
+            ctx.entry(Some(&principal), "denied", refused.status()),
+        )
+        .await;
+        return refused;
     }
     req.extensions_mut().insert(principal.clone());
     let response = next.run(req).await;

@@ -12,6 +12,7 @@ pub mod cli;
 pub mod middleware;
 pub mod oidc;
 pub mod policy;
+pub mod quota;
 pub mod tokens;
 
 use clap::{Args, ValueEnum};

@@ -222,7 +222,12 @@ impl JobSystem {
             if let Ok(permit) = Arc::clone(&self.slots).try_acquire_owned() {
                 match self
                     .store
-                    .claim_next(&self.worker_id, now_ms(), self.config.lease_ms as i64)
+                    .claim_next(
+                        &self.worker_id,
+                        now_ms(),
+                        self.config.lease_ms as i64,
+                        self.config.quotas.quota_running_jobs,
+                    )
                     .await
                 {
                     Ok(Some((job, lease))) => {

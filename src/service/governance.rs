@@ -5,6 +5,7 @@ use super::error::{AppError, Problem};
 use super::studies::{parse_id, remove_dirs};
 use super::AppState;
 use crate::auth::audit::{self, AuditFilter, AuditRow};
+use crate::auth::quota::QuotaSettings;
 use crate::store::retention::{DeleteJob, TenantUsage};
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
@@ -94,15 +95,27 @@ pub async fn list_audit(
     Ok(Json(AuditPage { items, next_cursor }))
 }
 
-/// Every tenant's studies, jobs and stored bytes.
+/// Every tenant's holdings and the quotas that apply to each.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct UsageReport {
+    /// The per-tenant quotas in force (0 = no limit).
+    pub quotas: QuotaSettings,
+    /// One row per tenant.
+    pub tenants: Vec<TenantUsage>,
+}
+
+/// Every tenant's studies, jobs and stored bytes, with the quotas.
 #[utoipa::path(
     get,
     path = "/v1/admin/usage",
     tag = "governance",
-    responses((status = 200, body = Vec<TenantUsage>))
+    responses((status = 200, body = UsageReport))
 )]
-pub async fn usage(State(state): State<AppState>) -> Result<Json<Vec<TenantUsage>>, AppError> {
-    Ok(Json(state.store.tenant_usage().await?))
+pub async fn usage(State(state): State<AppState>) -> Result<Json<UsageReport>, AppError> {
+    Ok(Json(UsageReport {
+        quotas: state.config.quotas.clone(),
+        tenants: state.store.tenant_usage().await?,
+    }))
 }
 
 /// Delete a finished job with its artifacts and files (409 while queued or running: cancel first).

@@ -188,6 +188,7 @@ pub async fn submit_job(
         idempotency_key: key,
         max_attempts: state.config.max_attempts,
         tenant: principal.tenant.clone(),
+        max_queued: state.config.quotas.quota_queued_jobs,
     };
     match state.store.submit_job(new, now_ms()).await? {
         Submission::Created(job) => {
@@ -196,6 +197,10 @@ pub async fn submit_job(
             Ok(accepted(job_view(&state, job).await?, false))
         }
         Submission::Replayed(job) => Ok(accepted(job_view(&state, job).await?, true)),
+        Submission::QueueFull(n) => Ok(crate::auth::quota::too_many(
+            format!("the tenant already has {n} jobs queued (--quota-queued-jobs); retry when some have started"),
+            Duration::from_secs(30),
+        )),
         Submission::KeyReused => Err(AppError::client(
             StatusCode::UNPROCESSABLE_ENTITY,
             "idempotency-key-reused",

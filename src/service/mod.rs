@@ -58,6 +58,8 @@ pub struct AppState {
     pub pacs: Arc<dicomweb::client::PacsRegistry>,
     /// How requests are authenticated (`--auth`).
     pub auth: Arc<crate::auth::middleware::Authenticator>,
+    /// Per-tenant upload rate buckets (`--quota-uploads-per-minute`).
+    pub upload_rate: Arc<crate::auth::quota::UploadRate>,
 }
 
 /// Why the application could not start.
@@ -173,11 +175,13 @@ impl Application {
             models,
             pacs: Arc::new(pacs),
             auth: Arc::new(auth),
+            upload_rate: Arc::default(),
         };
         let router = router(state.clone());
         // deliveries of succeeded jobs to their PACS; stops with the server
         tokio::spawn(deliver::run_deliveries(state.clone()));
-        // --retention-days: purges old patient data; stops with the server
+        // --retention-days: the first purge before serving, then hourly until stopped
+        retention::pass(&state).await;
         tokio::spawn(retention::run_retention(state.clone()));
         tracing::info!(port, data_dir = %state.config.data_dir.display(), "cardiofuse built");
         Ok(Application {

@@ -1,7 +1,8 @@
 //! `--retention-days`: deletes studies (with the jobs made from them),
 //! finished jobs and failed imports older than the limit, files included.
-//! Runs at start and then hourly until the server stops; a study a live job
-//! still uses is skipped and retried on the next pass.
+//! The first pass runs before the server accepts requests
+//! ([`crate::service::Application::build`]), then hourly until it stops; a
+//! study a live job still uses is skipped and retried on the next pass.
 
 use super::studies::remove_dirs;
 use super::AppState;
@@ -88,32 +89,40 @@ pub async fn purge_once(
     Ok(purged)
 }
 
-/// The hourly loop (nothing when `--retention-days` is 0).
-pub async fn run_retention(state: AppState) {
+/// One logged pass (nothing when `--retention-days` is 0).
+pub async fn pass(state: &AppState) {
     let days = state.config.auth.retention_days;
     if days == 0 {
         return;
     }
-    loop {
-        match purge_once(&state, days, now_ms()).await {
-            Ok(p) if p != Purged::default() => {
-                tracing::info!(
-                    studies = p.studies,
-                    jobs = p.jobs,
-                    imports = p.imports,
-                    days,
-                    "retention purge"
-                )
-            }
-            Ok(_) => {}
-            Err(e) => tracing::error!(
-                status = e.status().as_u16(),
-                "retention purge failed; retrying next pass"
-            ),
+    match purge_once(state, days, now_ms()).await {
+        Ok(p) if p != Purged::default() => {
+            tracing::info!(
+                studies = p.studies,
+                jobs = p.jobs,
+                imports = p.imports,
+                days,
+                "retention purge"
+            )
         }
+        Ok(_) => {}
+        Err(e) => tracing::error!(
+            status = e.status().as_u16(),
+            "retention purge failed; retrying next pass"
+        ),
+    }
+}
+
+/// The hourly passes after the first (nothing when `--retention-days` is 0).
+pub async fn run_retention(state: AppState) {
+    if state.config.auth.retention_days == 0 {
+        return;
+    }
+    loop {
         tokio::select! {
             _ = tokio::time::sleep(PASS_INTERVAL) => {}
             _ = state.shutdown.cancelled() => return,
         }
+        pass(&state).await;
     }
 }

@@ -211,6 +211,8 @@ pub struct NewJob {
     pub max_attempts: u32,
     /// The submitter's tenant: both studies must be its own.
     pub tenant: String,
+    /// Most queued jobs the tenant may have (0 = no limit).
+    pub max_queued: u32,
 }
 
 /// Which study of a submission is unusable.
@@ -235,6 +237,8 @@ pub enum Submission {
     MissingStudy(StudyRole),
     /// A referenced study has the other modality.
     WrongModality(StudyRole, Modality),
+    /// The tenant already has this many jobs queued (its quota).
+    QueueFull(u32),
 }
 
 /// Outcome of [`Store::request_cancel`].
@@ -371,6 +375,18 @@ impl Store {
                 } else {
                     Submission::KeyReused
                 });
+            }
+        }
+        if job.max_queued > 0 {
+            // under the write lock: concurrent submissions cannot both pass
+            let queued: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM jobs WHERE tenant = ?1 AND state = 'queued'",
+            )
+            .bind(&job.tenant)
+            .fetch_one(&mut *tx)
+            .await?;
+            if queued >= i64::from(job.max_queued) {
+                return Ok(Submission::QueueFull(job.max_queued));
             }
         }
         for (role, id, want) in [
@@ -548,7 +564,8 @@ impl Store {
         Ok(touched)
     }
 
-    /// Leases the oldest due queued job to `owner`, counting an attempt.
+    /// Leases the oldest due queued job to `owner`, counting an attempt,
+    /// skipping tenants that already run `max_running_per_tenant` jobs (0 = no limit).
     ///
     /// # Errors
     /// [`StoreError::Database`].
@@ -557,12 +574,16 @@ impl Store {
         owner: &str,
         now: i64,
         lease_ms: i64,
+        max_running_per_tenant: u32,
     ) -> Result<Option<(JobRecord, Lease)>, StoreError> {
         let mut tx = self.writer().begin_with("BEGIN IMMEDIATE").await?;
         let id: Option<String> = sqlx::query_scalar(
-            "SELECT id FROM jobs WHERE state = 'queued' AND run_at <= ?1 ORDER BY run_at, id LIMIT 1",
+            "SELECT id FROM jobs j WHERE state = 'queued' AND run_at <= ?1
+               AND (?2 = 0 OR (SELECT COUNT(*) FROM jobs r WHERE r.state = 'running' AND r.tenant = j.tenant) < ?2)
+             ORDER BY run_at, id LIMIT 1",
         )
         .bind(now)
+        .bind(i64::from(max_running_per_tenant))
         .fetch_optional(&mut *tx)
         .await?;
         let Some(id) = id else {

@@ -99,6 +99,21 @@ impl Store {
         Ok(DeleteJob::Deleted)
     }
 
+    /// Bytes a tenant holds: its studies (uploads and volumes) and its jobs' artifacts.
+    ///
+    /// # Errors
+    /// [`StoreError::Database`].
+    pub async fn tenant_stored_bytes(&self, tenant: &str) -> Result<u64, StoreError> {
+        let n: i64 = sqlx::query_scalar(
+            "SELECT (SELECT COALESCE(SUM(bytes + volume_bytes), 0) FROM studies WHERE tenant = ?1)
+                  + (SELECT COALESCE(SUM(a.bytes), 0) FROM artifacts a JOIN jobs j ON j.id = a.job_id WHERE j.tenant = ?1)",
+        )
+        .bind(tenant)
+        .fetch_one(self.reader())
+        .await?;
+        Ok(u64::try_from(n).unwrap_or(0))
+    }
+
     /// Every tenant's usage, by tenant name.
     ///
     /// # Errors
