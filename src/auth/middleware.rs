@@ -23,7 +23,6 @@ use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use base64::Engine;
-use std::net::SocketAddr;
 
 /// How this server authenticates, built once at start.
 #[derive(Debug)]
@@ -248,8 +247,8 @@ pub async fn guard(State(state): State<AppState>, mut req: Request, next: Next) 
             .to_owned(),
         client: req
             .extensions()
-            .get::<ConnectInfo<SocketAddr>>()
-            .map_or_else(|| "-".to_owned(), |c| c.0.to_string()),
+            .get::<ConnectInfo<crate::service::tls::PeerAddr>>()
+            .map_or_else(|| "-".to_owned(), |c| c.0 .0.to_string()),
     };
     let presented = credential(&req, docs);
     let principal = match authenticate(&state, presented).await {

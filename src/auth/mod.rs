@@ -179,6 +179,15 @@ pub struct AuthSettings {
     /// Checked at start and then hourly.
     #[arg(long, env = "CARDIOFUSE_RETENTION_DAYS", default_value_t = 0)]
     pub retention_days: u32,
+
+    /// Serve HTTPS with this PEM certificate chain (with `--tls-key`), for
+    /// deployments without a TLS-terminating ingress.
+    #[arg(long, env = "CARDIOFUSE_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+
+    /// The PEM private key of `--tls-cert`.
+    #[arg(long, env = "CARDIOFUSE_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
 }
 
 impl AuthSettings {
@@ -187,6 +196,9 @@ impl AuthSettings {
     /// # Errors
     /// A message naming the flags to change.
     pub fn validate(&self, bind: std::net::SocketAddr) -> Result<(), String> {
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return Err("give both --tls-cert and --tls-key, or neither".into());
+        }
         match self.mode {
             AuthMode::None => {
                 if !bind.ip().is_loopback() && !self.insecure_allow_no_auth {

@@ -18,6 +18,7 @@ pub mod openapi;
 pub mod pull;
 pub mod retention;
 pub mod studies;
+pub mod tls;
 
 use crate::config::Config;
 use crate::jobs::{JobRunner, JobSystem, PipelineRunner};
@@ -103,6 +104,7 @@ pub struct Application {
     router: Router,
     state: AppState,
     dispatcher: Option<JoinHandle<()>>,
+    tls: Option<Arc<tokio_rustls::rustls::ServerConfig>>,
 }
 
 impl Application {
@@ -140,6 +142,12 @@ impl Application {
         let pacs = dicomweb::client::PacsRegistry::new(config.pacs_endpoints()?).map_err(|e| {
             crate::config::ConfigError(format!("--pacs: cannot build the HTTP client: {e}"))
         })?;
+        let tls = match (&config.auth.tls_cert, &config.auth.tls_key) {
+            (Some(c), Some(k)) => {
+                Some(tls::server_config(c, k).map_err(crate::config::ConfigError)?)
+            }
+            _ => None,
+        };
         let auth = crate::auth::middleware::Authenticator::build(&config.auth)
             .await
             .map_err(crate::config::ConfigError)?;
@@ -190,6 +198,7 @@ impl Application {
             router,
             state,
             dispatcher,
+            tls,
         })
     }
 
@@ -221,13 +230,23 @@ impl Application {
         });
         let serve_token = token.clone();
         // the peer address goes into the audit trail
-        let served = axum::serve(
-            self.listener,
-            self.router
-                .into_make_service_with_connect_info::<std::net::SocketAddr>(),
-        )
-        .with_graceful_shutdown(async move { serve_token.cancelled().await })
-        .await;
+        let app = self
+            .router
+            .into_make_service_with_connect_info::<tls::PeerAddr>();
+        let stop = async move { serve_token.cancelled().await };
+        let served = match self.tls {
+            Some(config) => {
+                let listener = tls::TlsListener::new(self.listener, config)?;
+                axum::serve(listener, app)
+                    .with_graceful_shutdown(stop)
+                    .await
+            }
+            None => {
+                axum::serve(self.listener, app)
+                    .with_graceful_shutdown(stop)
+                    .await
+            }
+        };
         tracing::info!("stopped accepting requests; stopping workers");
         self.state
             .jobs
