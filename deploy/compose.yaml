@@ -16,15 +16,20 @@ services:
       CARDIOFUSE_DATA_DIR: /data
       # binding beyond loopback needs authentication (`none` refuses to start)
       CARDIOFUSE_AUTH: static
+      # TLS in the process (no ingress in front): put tls.crt and tls.key in
+      # deploy/tls/; k8s/ shows the other way, TLS at the ingress
+      CARDIOFUSE_TLS_CERT: /tls/tls.crt
+      CARDIOFUSE_TLS_KEY: /tls/tls.key
       CARDIOFUSE_LOG_FORMAT: json
       CARDIOFUSE_MAX_CONCURRENT_JOBS: "1"
       CARDIOFUSE_SHUTDOWN_GRACE_MS: "20000"
     volumes:
       - cardiofuse-data:/data
+      - ./tls:/tls:ro
     # longer than the shutdown grace so running jobs can finish or be released
     stop_grace_period: 30s
     healthcheck:
-      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8080/readyz"]
+      test: ["CMD", "curl", "-fsS", "--cacert", "/tls/tls.crt", "https://127.0.0.1:8080/readyz"]
       interval: 30s
       timeout: 3s
       start_period: 10s

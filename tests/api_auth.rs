@@ -369,6 +369,12 @@ async fn every_operation_refuses_no_token_wrong_role_and_other_tenants() {
     assert!(denied
         .iter()
         .any(|r| r["status"] == 401 && r["actor"] == "-"));
+    assert!(
+        denied
+            .iter()
+            .all(|r| r["client"].as_str().unwrap().starts_with("127.0.0.1:")),
+        "the peer address is recorded"
+    );
     assert!(denied
         .iter()
         .any(|r| r["status"] == 404 && r["tenant"] == "ward-b"));

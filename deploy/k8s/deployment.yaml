@@ -42,6 +42,9 @@ spec:
             # binding beyond loopback needs authentication (docs/security.md):
             # static tokens (`kubectl exec deploy/cardiofuse -- cardiofuse tokens
             # create --tenant T --role R`), or oidc with the issuer and audience
+            # TLS terminates at the ingress here (plain HTTP inside the cluster);
+            # without one, mount a Secret and set CARDIOFUSE_TLS_CERT/_KEY
+            # (deploy/compose.yaml shows that way)
             - name: CARDIOFUSE_AUTH
               value: static
             # - name: CARDIOFUSE_AUTH
