@@ -220,6 +220,13 @@ pub struct Config {
         value_delimiter = ','
     )]
     pub cors_origin: Vec<String>,
+    /// Authentication, tenants, the audit trail and raw-input retention (docs/security.md).
+    #[command(flatten)]
+    pub auth: crate::auth::AuthSettings,
+
+    /// Per-tenant quotas (docs/security.md).
+    #[command(flatten)]
+    pub quotas: crate::auth::quota::QuotaSettings,
 }
 
 /// A setting combination that cannot work; the message names the flags.
@@ -364,6 +371,7 @@ impl Config {
         self.pacs_endpoints()?;
         crate::service::ui::cors_layer(&self.cors_origin)
             .map_err(|e| ConfigError(e.to_string()))?;
+        self.auth.validate(self.bind).map_err(ConfigError)?;
         Ok(())
     }
 }
@@ -415,6 +423,20 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("--header-read-timeout-ms"));
+    }
+
+    #[test]
+    fn no_auth_off_loopback_refuses_to_start_unless_insecure() {
+        let mut cfg = Config::with_data_dir("d", "0.0.0.0:8080".parse().unwrap());
+        let e = cfg.validate().unwrap_err();
+        assert!(e.0.contains("--insecure-allow-no-auth"), "{e}");
+        cfg.auth.insecure_allow_no_auth = true;
+        cfg.validate().unwrap();
+        cfg.auth.insecure_allow_no_auth = false;
+        cfg.auth.mode = crate::auth::AuthMode::Static;
+        cfg.validate().unwrap();
+        cfg.auth.mode = crate::auth::AuthMode::Oidc;
+        assert!(cfg.validate().is_err(), "oidc needs issuer and audience");
     }
 
     #[test]

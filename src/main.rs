@@ -17,12 +17,10 @@ struct Cli {
     command: Command,
 }
 
-// parsed once at start-up: the size of the `serve` settings does not matter
-#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run the HTTP service.
-    Serve(Config),
+    Serve(Box<Config>),
     /// Write the OpenAPI document (default openapi/openapi.json) and the
     /// JSON Schema of report.json (default openapi/report.schema.json).
     Openapi {
@@ -48,12 +46,24 @@ enum Command {
         #[command(subcommand)]
         what: cardiofuse::cli::segmentation::SegmentationCommand,
     },
+    /// Static API tokens for `serve --auth static`: create, list, revoke.
+    Tokens {
+        /// What to do.
+        #[command(subcommand)]
+        what: cardiofuse::auth::cli::TokensCommand,
+    },
+    /// The audit trail: `audit verify` checks its hash chain.
+    Audit {
+        /// What to do.
+        #[command(subcommand)]
+        what: cardiofuse::auth::cli::AuditCommand,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Serve(config) => serve(config),
+        Command::Serve(config) => serve(*config),
         Command::Openapi { out, report_schema } => {
             write_text(&out, &cardiofuse::service::openapi::document_json()?)?;
             write_text(
@@ -66,6 +76,8 @@ fn main() -> anyhow::Result<()> {
         Command::Landmarks(args) => cardiofuse::cli::landmarks::run(args),
         Command::Eval(args) => cardiofuse::cli::eval::run(*args),
         Command::Segmentation { what } => cardiofuse::cli::segmentation::run(&what),
+        Command::Tokens { what } => cardiofuse::auth::cli::run_tokens(what),
+        Command::Audit { what } => cardiofuse::auth::cli::run_audit(what),
     }
 }
 

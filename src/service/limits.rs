@@ -6,7 +6,7 @@
 use super::error::{problem_response, Problem};
 use crate::config::Config;
 use axum::body::Body;
-use axum::extract::{Request, State};
+use axum::extract::{ConnectInfo, Request, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware::Next;
 use axum::response::Response;
@@ -26,7 +26,10 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::Semaphore;
 use tokio::task::JoinSet;
 use tokio::time::{Instant, Sleep};
+use tokio_rustls::rustls::ServerConfig;
+use tokio_rustls::TlsAcceptor;
 use tokio_util::sync::CancellationToken;
+use tower::ServiceExt;
 
 /// The connection-level settings of [`serve`].
 #[derive(Debug, Clone, Copy)]
@@ -50,7 +53,7 @@ impl ConnectionLimits {
     }
 }
 
-/// Serves `router` on `listener` until `token` is cancelled, then stops
+/// Serves `router` on `listener` (over TLS with `tls`) until `token` is cancelled, then stops
 /// accepting, asks every connection to finish its request and, after
 /// `limits.drain`, cuts the ones still open.
 ///
@@ -61,17 +64,19 @@ pub async fn serve(
     listener: TcpListener,
     router: Router,
     limits: ConnectionLimits,
+    tls: Option<Arc<ServerConfig>>,
     token: CancellationToken,
 ) -> std::io::Result<()> {
     let permits = Arc::new(Semaphore::new(limits.max_connections));
+    let acceptor = tls.map(TlsAcceptor::from);
     let mut connections = JoinSet::new();
     loop {
-        let stream = tokio::select! {
+        let (stream, peer) = tokio::select! {
             _ = token.cancelled() => break,
             // reap finished connection tasks so the set stays small
             Some(_) = connections.join_next(), if !connections.is_empty() => continue,
             accepted = listener.accept() => match accepted {
-                Ok((stream, _)) => stream,
+                Ok(accepted) => accepted,
                 Err(e) => {
                     // EMFILE and the like: back off instead of spinning
                     tracing::warn!(error = %e, "accept failed");
@@ -85,28 +90,26 @@ pub async fn serve(
             continue;
         };
         let _ = stream.set_nodelay(true);
-        let service = TowerToHyperService::new(router.clone());
-        let token = token.clone();
+        // the peer address goes into the audit trail
+        let service = TowerToHyperService::new(router.clone().map_request(
+            move |mut request: Request<hyper::body::Incoming>| {
+                request
+                    .extensions_mut()
+                    .insert(ConnectInfo(super::tls::PeerAddr(peer)));
+                request
+            },
+        ));
+        let (token, acceptor) = (token.clone(), acceptor.clone());
         connections.spawn(async move {
             let _permit = permit;
-            let mut builder = hyper::server::conn::http1::Builder::new();
-            builder
-                .timer(TokioTimer::new())
-                .header_read_timeout(limits.header_read_timeout);
-            let connection = builder
-                .serve_connection(TokioIo::new(stream), service)
-                .with_upgrades();
-            tokio::pin!(connection);
-            tokio::select! {
-                result = connection.as_mut() => {
-                    if let Err(e) = result {
-                        tracing::debug!(error = %e, "connection ended with an error");
-                    }
-                }
-                _ = token.cancelled() => {
-                    connection.as_mut().graceful_shutdown();
-                    let _ = connection.await;
-                }
+            match acceptor {
+                None => serve_connection(stream, service, limits, token).await,
+                // the handshake runs on this connection's task, under its own
+                // timeout: a silent client never stalls the accept loop
+                Some(acceptor) => match super::tls::handshake(&acceptor, stream).await {
+                    Some(tls) => serve_connection(tls, service, limits, token).await,
+                    None => tracing::debug!(%peer, "TLS handshake failed or timed out"),
+                },
             }
         });
     }
@@ -125,6 +128,44 @@ pub async fn serve(
         }
     }
     Ok(())
+}
+
+/// One HTTP/1 connection over `io` (plain or TLS), with the header-read
+/// timeout, until it ends or `token` asks it to finish its request.
+async fn serve_connection<I, S>(
+    io: I,
+    service: S,
+    limits: ConnectionLimits,
+    token: CancellationToken,
+) where
+    I: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+    S: hyper::service::Service<
+            Request<hyper::body::Incoming>,
+            Response = Response,
+            Error = std::convert::Infallible,
+        > + Send
+        + 'static,
+    S::Future: Send + 'static,
+{
+    let mut builder = hyper::server::conn::http1::Builder::new();
+    builder
+        .timer(TokioTimer::new())
+        .header_read_timeout(limits.header_read_timeout);
+    let connection = builder
+        .serve_connection(TokioIo::new(io), service)
+        .with_upgrades();
+    tokio::pin!(connection);
+    tokio::select! {
+        result = connection.as_mut() => {
+            if let Err(e) = result {
+                tracing::debug!(error = %e, "connection ended with an error");
+            }
+        }
+        _ = token.cancelled() => {
+            connection.as_mut().graceful_shutdown();
+            let _ = connection.await;
+        }
+    }
 }
 
 /// The body of the 503 sent to a connection over the cap.

@@ -13,14 +13,17 @@ pub mod dicomweb;
 pub mod dto;
 pub mod error;
 pub mod files;
+pub mod governance;
 pub mod health;
 pub mod jobs;
 pub mod limits;
 mod multipart_guard;
 pub mod openapi;
 pub mod pull;
+pub mod retention;
 pub mod studies;
 pub mod sweeper;
+pub mod tls;
 pub mod ui;
 
 use crate::config::Config;
@@ -62,6 +65,10 @@ pub struct AppState {
     pub pacs: Arc<dicomweb::client::PacsRegistry>,
     /// The decode admission gate and the other per-process resource limits.
     pub admission: Arc<admission::Admission>,
+    /// How requests are authenticated (`--auth`).
+    pub auth: Arc<crate::auth::middleware::Authenticator>,
+    /// Per-tenant upload rate buckets (`--quota-uploads-per-minute`).
+    pub upload_rate: Arc<crate::auth::quota::UploadRate>,
 }
 
 /// Why the application could not start.
@@ -109,6 +116,7 @@ pub struct Application {
     state: AppState,
     dispatcher: Option<JoinHandle<()>>,
     lock: datadir::DataDirLock,
+    tls: Option<Arc<tokio_rustls::rustls::ServerConfig>>,
 }
 
 impl Application {
@@ -148,6 +156,15 @@ impl Application {
         })?;
         // before anything touches the directory: a second process must not sweep it
         let lock = datadir::lock(&config.data_dir)?;
+        let tls = match (&config.auth.tls_cert, &config.auth.tls_key) {
+            (Some(c), Some(k)) => {
+                Some(tls::server_config(c, k).map_err(crate::config::ConfigError)?)
+            }
+            _ => None,
+        };
+        let auth = crate::auth::middleware::Authenticator::build(&config.auth)
+            .await
+            .map_err(crate::config::ConfigError)?;
         let store = Store::open(&config.data_dir, &config.database_path()).await?;
         sweep_orphans(&store).await?;
         let config = Arc::new(config);
@@ -181,6 +198,8 @@ impl Application {
             models,
             pacs: Arc::new(pacs),
             admission,
+            auth: Arc::new(auth),
+            upload_rate: Arc::default(),
         };
         let router = router(state.clone());
         // deliveries of succeeded jobs to their PACS; stops with the server
@@ -189,6 +208,9 @@ impl Application {
             state.clone(),
             Duration::from_millis(state.config.orphan_sweep_interval_ms),
         ));
+        // --retention-days: the first purge before serving, then hourly until stopped
+        retention::pass(&state).await;
+        tokio::spawn(retention::run_retention(state.clone()));
         tracing::info!(port, data_dir = %state.config.data_dir.display(), "cardiofuse built");
         Ok(Application {
             listener,
@@ -197,6 +219,7 @@ impl Application {
             state,
             dispatcher,
             lock,
+            tls,
         })
     }
 
@@ -231,6 +254,7 @@ impl Application {
             self.listener,
             self.router,
             limits::ConnectionLimits::of(&self.state.config),
+            self.tls,
             serve_token,
         )
         .await;
@@ -377,6 +401,7 @@ pub fn router(state: AppState) -> Router {
     let request_id = HeaderName::from_static(REQUEST_ID_HEADER);
     let upload_limit = usize::try_from(state.config.max_upload_bytes).unwrap_or(usize::MAX);
     let (api, doc) = openapi::api_router(upload_limit).split_for_parts();
+    let doc = openapi::secured(doc);
     let metrics = Arc::clone(&state.metrics);
     let json_limit = state.config.max_json_bytes;
     // validated at build; an invalid origin cannot reach here
@@ -386,6 +411,10 @@ pub fn router(state: AppState) -> Router {
         .merge(api)
         .merge(utoipa_swagger_ui::SwaggerUi::new("/docs").url("/openapi.json", doc))
         .merge(ui::router())
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            crate::auth::middleware::guard,
+        ))
         .with_state(state)
         .layer(DefaultBodyLimit::max(json_limit))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(

@@ -12,6 +12,7 @@ pub mod clock;
 pub mod job_state;
 pub mod jobs;
 pub mod pacs;
+pub mod retention;
 pub mod studies;
 
 use sqlx::sqlite::{
