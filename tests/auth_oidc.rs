@@ -221,6 +221,33 @@ async fn jwts_are_validated_against_the_providers_keys() {
         .await
         .unwrap();
     assert_eq!(r.status().as_u16(), 404);
+
+    // the provider's keys cannot be fetched: a token under an unpublished kid
+    // cannot be checked, which is the server's trouble (503, retry), not a 401;
+    // tokens under cached keys still pass
+    std::fs::remove_file(&jwks).unwrap();
+    let unpublished = sign(Algorithm::RS256, "rsa2.pem", "rsa-9", &ok);
+    let r = app
+        .client
+        .get(app.url("/v1/studies"))
+        .bearer_auth(&unpublished)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 503, "keys unavailable");
+    assert!(r.headers().contains_key("retry-after"));
+    let body: Value = r.json().await.unwrap();
+    let detail = body["detail"].as_str().unwrap_or_default();
+    assert!(detail.contains("identity provider"), "{body}");
+    assert!(
+        !detail.contains("jwks.json"),
+        "no paths in the detail: {body}"
+    );
+    assert_eq!(
+        status(&app, &reader, "/v1/studies").await,
+        200,
+        "cached key"
+    );
     app.stop().await;
 }
 

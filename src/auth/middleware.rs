@@ -10,7 +10,7 @@
 //! 500: no unaudited access.
 
 use super::audit::{self, AuditEntry};
-use super::oidc::OidcVerifier;
+use super::oidc::{OidcError, OidcVerifier};
 use super::policy::{self, Owned};
 use super::{tokens, AuthMode, AuthSettings, Principal};
 use crate::service::error::AppError;
@@ -105,27 +105,54 @@ fn credential(req: &Request, docs: bool) -> Option<String> {
 
 /// `credential` is read from the request beforehand: a `&Request` held across
 /// an await would make the middleware's future not `Send` (the body is not `Sync`).
-async fn authenticate(state: &AppState, credential: Option<String>) -> Result<Principal, String> {
+/// Why a request could not be authenticated.
+#[derive(Debug)]
+enum AuthFailure {
+    /// The credential is missing or refused: 401, detail for the caller.
+    Refused(String),
+    /// The credential could not be checked (token store or identity
+    /// provider unreachable): 503 with Retry-After, since the caller's
+    /// credential may well be good.
+    Unavailable(&'static str),
+}
+
+async fn authenticate(
+    state: &AppState,
+    credential: Option<String>,
+) -> Result<Principal, AuthFailure> {
+    let required = || AuthFailure::Refused("a bearer token is required".into());
     match state.auth.as_ref() {
         Authenticator::None => Ok(Principal::anonymous()),
         Authenticator::Static => {
-            let token = credential.ok_or("a bearer token is required")?;
+            let token = credential.ok_or_else(required)?;
             match tokens::lookup(&state.store, &token).await {
                 Ok(Some(t)) => Ok(Principal {
                     actor: format!("token:{}", t.id),
                     tenant: t.tenant,
                     role: t.role,
                 }),
-                Ok(None) => Err("the token is unknown or revoked".into()),
+                Ok(None) => Err(AuthFailure::Refused(
+                    "the token is unknown or revoked".into(),
+                )),
                 Err(e) => {
                     tracing::error!(error = %e, "token lookup failed");
-                    Err("the token could not be checked".into())
+                    Err(AuthFailure::Unavailable(
+                        "the token could not be checked right now; retry shortly",
+                    ))
                 }
             }
         }
         Authenticator::Oidc(v) => {
-            let token = credential.ok_or("a bearer token is required")?;
-            v.verify(&token).await.map_err(|e| e.to_string())
+            let token = credential.ok_or_else(required)?;
+            v.verify(&token).await.map_err(|e| match e {
+                OidcError::Keys(_) => {
+                    tracing::error!(error = %e, "fetching the identity provider's keys failed");
+                    AuthFailure::Unavailable(
+                        "the identity provider's keys could not be fetched; retry shortly",
+                    )
+                }
+                refused => AuthFailure::Refused(refused.to_string()),
+            })
         }
     }
 }
@@ -253,9 +280,16 @@ pub async fn guard(State(state): State<AppState>, mut req: Request, next: Next) 
     let presented = credential(&req, docs);
     let principal = match authenticate(&state, presented).await {
         Ok(p) => p,
-        Err(why) => {
+        Err(AuthFailure::Refused(why)) => {
             audit_refusal(&state, ctx.entry(None, "denied", StatusCode::UNAUTHORIZED)).await;
             return unauthorized(&why, docs);
+        }
+        Err(AuthFailure::Unavailable(why)) => {
+            let status = StatusCode::SERVICE_UNAVAILABLE;
+            audit_refusal(&state, ctx.entry(None, "failed", status)).await;
+            return AppError::unavailable(why)
+                .with_retry_after(5)
+                .into_response();
         }
     };
     if principal.role < need {
