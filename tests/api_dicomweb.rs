@@ -231,3 +231,23 @@ async fn pull_without_a_configured_pacs_is_422_naming_the_flag() {
     }
     app.stop().await;
 }
+
+/// Regression (schemathesis, session 8): QIDO clamped `limit=0` to 1 and took
+/// offsets above the int32 range its schema declares; both are now 400s, and
+/// the bounds themselves are accepted.
+#[tokio::test]
+async fn qido_paging_outside_the_declared_bounds_is_400() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = TestApp::start_in(dir.path(), |_| {}).await;
+    let status = |query: &'static str| {
+        let url = app.url(&format!("/dicom-web/studies?{query}"));
+        let client = app.client.clone();
+        async move { client.get(url).send().await.unwrap().status().as_u16() }
+    };
+    assert_eq!(status("limit=0").await, 400);
+    assert_eq!(status("limit=1001").await, 400);
+    assert_eq!(status("offset=2147483648").await, 400);
+    assert_eq!(status("limit=1").await, 200);
+    assert_eq!(status("limit=1000&offset=2147483647").await, 200);
+    app.stop().await;
+}

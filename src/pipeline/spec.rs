@@ -30,6 +30,24 @@ use std::str::FromStr;
 /// A 4×4 matrix as rows (the JSON form of every matrix in a job).
 pub type RowMajor4 = [[f64; 4]; 4];
 
+/// The OpenAPI schema of a [`RowMajor4`]: 4 rows of 4 numbers, so that a
+/// client (or a schema-driven tester) knows the shape the parser demands.
+fn row_major4_schema() -> utoipa::openapi::schema::Array {
+    use utoipa::openapi::schema::{ArrayBuilder, KnownFormat, ObjectBuilder, SchemaFormat, Type};
+    let number = ObjectBuilder::new()
+        .schema_type(Type::Number)
+        .format(Some(SchemaFormat::KnownFormat(KnownFormat::Double)));
+    let row = ArrayBuilder::new()
+        .items(number)
+        .min_items(Some(4))
+        .max_items(Some(4));
+    ArrayBuilder::new()
+        .items(row)
+        .min_items(Some(4))
+        .max_items(Some(4))
+        .build()
+}
+
 /// Every method the API knows, in `/v1/methods` order (the order of [`METHODS`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum MethodName {
@@ -203,7 +221,7 @@ pub struct JobOptions {
     /// `manual` (also as a compared method), refused otherwise. Last row
     /// must be `0 0 0 1`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(value_type = Option<Vec<Vec<f64>>>)]
+    #[schema(schema_with = row_major4_schema)]
     pub spect_to_cta_matrix: Option<RowMajor4>,
     /// Parameters of the fine method (docs/registration.md), every one
     /// optional with its documented default; `scanner` and `manual` take none.

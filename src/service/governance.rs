@@ -19,8 +19,10 @@ use utoipa::{IntoParams, ToSchema};
 #[into_params(parameter_in = Query)]
 pub struct AuditQuery {
     /// Rows per page, 1–500 (default 100).
+    #[param(minimum = 1, maximum = 500)]
     pub limit: Option<u32>,
     /// The `next_cursor` of the previous page.
+    #[param(minimum = 0)]
     pub cursor: Option<i64>,
     /// Only this tenant's rows.
     pub tenant: Option<String>,

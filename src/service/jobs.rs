@@ -141,8 +141,10 @@ fn accepted(job: Job, replayed: bool) -> Response {
     responses(
         (status = 202, description = "Queued (or the job already submitted with this key)", body = Job,
          headers(("Location" = String, description = "The job's URL"), ("Retry-After" = String, description = "Seconds before the first poll"))),
+        (status = 400, description = "A malformed JSON body or Idempotency-Key header", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "A study does not exist", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid options, unavailable method, wrong modality, or a reused idempotency key", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "An automatic method while the segmentation models are not loaded", body = Problem, content_type = "application/problem+json"),
     )
 )]
 pub async fn submit_job(

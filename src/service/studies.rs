@@ -199,6 +199,7 @@ fn format_name(f: StudyFormat) -> String {
     responses(
         (status = 201, description = "Stored", body = Study, headers(("Location" = String, description = "The study's URL"))),
         (status = 202, description = "A PACS pull accepted: the study is `importing`; poll it", body = PendingStudy, headers(("Location" = String, description = "The study's URL"))),
+        (status = 400, description = "A malformed multipart body (no boundary, unreadable part headers) or JSON body", body = Problem, content_type = "application/problem+json"),
         (status = 502, description = "The PACS cannot be queried", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Larger than a configured limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not a supported format", body = Problem, content_type = "application/problem+json"),

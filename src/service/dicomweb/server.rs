@@ -104,7 +104,7 @@ pub async fn stow(
     post,
     path = "/dicom-web/studies/{study}",
     tag = "dicomweb",
-    params(("study" = String, Path, description = "StudyInstanceUID every instance must carry")),
+    params(("study" = String, Path, description = "StudyInstanceUID every instance must carry", pattern = r"^(0|[1-9][0-9]*)(\.(0|[1-9][0-9]*))*$", max_length = 64)),
     request_body(content = Vec<u8>, content_type = "multipart/related"),
     responses(
         (status = 200, description = "Every instance stored", content_type = "application/dicom+json"),
@@ -491,18 +491,32 @@ impl Drop for RemoveDir {
 pub struct QidoQuery {
     /// Match one StudyInstanceUID (studies search only).
     #[serde(rename = "StudyInstanceUID", alias = "0020000D")]
+    #[param(pattern = r"^(0|[1-9][0-9]*)(\.(0|[1-9][0-9]*))*$", max_length = 64)]
     pub study_instance_uid: Option<String>,
     /// At most this many results (default and cap 1000).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<u32>,
     /// Skip this many.
+    #[param(minimum = 0, maximum = 2147483647)]
     pub offset: Option<u32>,
 }
 
-fn page(q: &QidoQuery) -> (u32, u32) {
-    (
-        q.limit.unwrap_or(1000).clamp(1, 1000),
-        q.offset.unwrap_or(0),
-    )
+/// The page a QIDO query asks for, refused (400) outside the bounds its
+/// parameters declare.
+fn page(q: &QidoQuery) -> Result<(u32, u32), AppError> {
+    let limit = q.limit.unwrap_or(1000);
+    if !(1..=1000).contains(&limit) {
+        return Err(AppError::bad_request(format!(
+            "limit {limit} is outside 1–1000"
+        )));
+    }
+    let offset = q.offset.unwrap_or(0);
+    if i32::try_from(offset).is_err() {
+        return Err(AppError::bad_request(format!(
+            "offset {offset} is above 2147483647"
+        )));
+    }
+    Ok((limit, offset))
 }
 
 fn dicom_json(items: Vec<Value>) -> Response {
@@ -545,7 +559,7 @@ pub async fn qido_studies(
     if let Some(u) = &q.study_instance_uid {
         check_uid(u)?;
     }
-    let (limit, offset) = page(&q);
+    let (limit, offset) = page(&q)?;
     let rows = state
         .store
         .dicom_studies(
@@ -576,7 +590,7 @@ pub async fn qido_studies(
     get,
     path = "/dicom-web/studies/{study}/series",
     tag = "dicomweb",
-    params(("study" = String, Path, description = "StudyInstanceUID"), QidoQuery),
+    params(("study" = String, Path, description = "StudyInstanceUID", pattern = r"^(0|[1-9][0-9]*)(\.(0|[1-9][0-9]*))*$", max_length = 64), QidoQuery),
     responses(
         (status = 200, description = "DICOM JSON array of series", content_type = "application/dicom+json"),
         (status = 400, body = Problem, content_type = "application/problem+json"),
@@ -591,7 +605,7 @@ pub async fn qido_series(
 ) -> Result<Response, AppError> {
     let Query(q) = query?;
     check_uid(&study)?;
-    let (limit, offset) = page(&q);
+    let (limit, offset) = page(&q)?;
     let base = base_url(&headers);
     let rows = state
         .store
@@ -618,8 +632,8 @@ pub async fn qido_series(
     path = "/dicom-web/studies/{study}/series/{series}/instances",
     tag = "dicomweb",
     params(
-        ("study" = String, Path, description = "StudyInstanceUID"),
-        ("series" = String, Path, description = "SeriesInstanceUID"),
+        ("study" = String, Path, description = "StudyInstanceUID", pattern = r"^(0|[1-9][0-9]*)(\.(0|[1-9][0-9]*))*$", max_length = 64),
+        ("series" = String, Path, description = "SeriesInstanceUID", pattern = r"^(0|[1-9][0-9]*)(\.(0|[1-9][0-9]*))*$", max_length = 64),
         QidoQuery
     ),
     responses(
@@ -636,7 +650,7 @@ pub async fn qido_instances(
     let Query(q) = query?;
     check_uid(&study)?;
     check_uid(&series)?;
-    let (limit, offset) = page(&q);
+    let (limit, offset) = page(&q)?;
     let rows = state
         .store
         .dicom_instances(&principal.tenant, &study, &series, limit, offset)
