@@ -636,13 +636,24 @@ pub fn parse_cursor(cursor: Option<&str>) -> Result<Option<Uuid>, super::error::
         .transpose()
 }
 
-/// Clamps a requested page size into 1–[`MAX_PAGE`].
+/// A requested page size of the studies and jobs lists: 1–[`MAX_PAGE`],
+/// [`DEFAULT_PAGE`] when not given.
 pub fn page_limit(limit: Option<u32>) -> Result<u32, super::error::AppError> {
+    bounded_limit(limit, DEFAULT_PAGE, MAX_PAGE)
+}
+
+/// A requested page size within 1–`max` (`default` when not given); 400
+/// outside it, as every list's `limit` parameter declares.
+pub fn bounded_limit(
+    limit: Option<u32>,
+    default: u32,
+    max: u32,
+) -> Result<u32, super::error::AppError> {
     match limit {
-        None => Ok(DEFAULT_PAGE),
-        Some(n) if (1..=MAX_PAGE).contains(&n) => Ok(n),
+        None => Ok(default),
+        Some(n) if (1..=max).contains(&n) => Ok(n),
         Some(n) => Err(super::error::AppError::bad_request(format!(
-            "limit {n} is outside 1–{MAX_PAGE}"
+            "limit {n} is outside 1–{max}"
         ))),
     }
 }

@@ -74,11 +74,7 @@ pub async fn list_audit(
     query: Result<Query<AuditQuery>, QueryRejection>,
 ) -> Result<Json<AuditPage>, AppError> {
     let Query(q) = query?;
-    let limit = match q.limit {
-        None => 100,
-        Some(n @ 1..=500) => n,
-        Some(n) => return Err(AppError::bad_request(format!("limit {n} is outside 1–500"))),
-    };
+    let limit = super::dto::bounded_limit(q.limit, 100, 500)?;
     let filter = AuditFilter {
         tenant: q.tenant,
         actor: q.actor,

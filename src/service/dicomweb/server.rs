@@ -504,12 +504,7 @@ pub struct QidoQuery {
 /// The page a QIDO query asks for, refused (400) outside the bounds its
 /// parameters declare.
 fn page(q: &QidoQuery) -> Result<(u32, u32), AppError> {
-    let limit = q.limit.unwrap_or(1000);
-    if !(1..=1000).contains(&limit) {
-        return Err(AppError::bad_request(format!(
-            "limit {limit} is outside 1–1000"
-        )));
-    }
+    let limit = crate::service::dto::bounded_limit(q.limit, 1000, 1000)?;
     let offset = q.offset.unwrap_or(0);
     if i32::try_from(offset).is_err() {
         return Err(AppError::bad_request(format!(
